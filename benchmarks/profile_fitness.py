@@ -38,6 +38,16 @@ def _time(fn, args, repeats: int):
     return statistics.median(times), min(times)
 
 
+def _population_fitness(problem):
+    """The population fitness as the engine compiles it (``GeneticSearch._evaluate``): the
+    population axis last, outputs stored once."""
+    def fn(q, box):
+        genomes = jnp.moveaxis(q, 0, -1)
+        return jax.lax.optimization_barrier(
+            jax.vmap(problem.fitness, in_axes=(-1, None))(genomes, box))
+    return jax.jit(fn)
+
+
 def _cases():
     full = GraspProblem()
     yield "fitness (all terms + rules)", full
@@ -72,8 +82,7 @@ def main() -> None:
         print(f"\nbatch {batch}, {repeats} repeats   {'median ms':>10} {'min ms':>8} "
               f"{'us/genome':>10}")
         for label, p in cases:
-            fn = jax.jit(jax.vmap(p.fitness, in_axes=(0, None)))
-            med, best = _time(fn, (q, BOX), repeats)
+            med, best = _time(_population_fitness(p), (q, BOX), repeats)
             print(f"{label:34s} {med * 1e3:10.3f} {best * 1e3:8.3f} {med / batch * 1e6:10.3f}")
 
 
