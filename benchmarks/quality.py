@@ -3,7 +3,7 @@
     python -m benchmarks.quality [--objectives paper,paper+epsilon] [--seeds 16]
         [--random-boxes 16] [--generations 5000] [--population 400] [--processes N]
         [--presets long-vertical,long-horizontal,small] [--batch all|case] [--json FILE]
-        [--max-penetration IN] [--sphere-radius IN] [--box-seed N]
+        [--max-penetration IN] [--sphere-radius IN] [--box-seed N] [--restarts K]
     python -m benchmarks.quality --quick          # 2 seeds, 2 random boxes, 60 x 60: a minute
 
 For every objective and every case (the paper's presets and ``--random-boxes`` random boxes,
@@ -24,13 +24,21 @@ Search ``s`` of a case uses ``jax.random.key(s)``, so each grasp is the one
 ``python -m jaxgrasp.run --preset P --objective O --seed s --generations G --population N``
 finds (for a random box: with ``--size/--position/--euler`` from the JSON).
 
-Batching: ``--batch all`` (default) runs every case and seed of an objective in ONE
-:func:`jaxgrasp.evolve.run_batch` call (boxes batched along axis 0, B = cases x seeds): one
-compilation per objective, the best use of a GPU. ``--batch case`` makes one call per case
-(B = seeds); the calls have the same shapes, and a persistent compilation cache (a temporary
-directory unless JAX already has one) makes them share one compilation. The wall time per
-search is ``(call wall - compile time) / B``: the amortised cost of one search in the batch;
-the compile time is measured with JAX's monitoring events and reported separately.
+Restarts: with ``--restarts K`` (default 1) each grasp of a (case, seed) is the best of K
+independent searches, the keys :func:`jaxgrasp.run.restart_keys` ``(s, K)`` and the winner
+ranked by the objective's search fitness as the engine ranks (feasible first; ties to the first
+restart, :meth:`~jaxgrasp.evolve.GeneticSearch.best_index`): the grasp
+``python -m jaxgrasp.run ... --seed s --restarts K`` reports. Only the winners are evaluated and
+hold-tested; each grasp record adds ``restart`` (the winner) and ``restart_search_fitness``.
+
+Batching: ``--batch all`` (default) runs every case, seed and restart of an objective in ONE
+:func:`jaxgrasp.evolve.run_batch` call (boxes batched along axis 0, B = cases x seeds x
+restarts): one compilation per objective, the best use of a GPU. ``--batch case`` makes one
+call per case (B = seeds x restarts); the calls have the same shapes, and a persistent
+compilation cache (a temporary directory unless JAX already has one) makes them share one
+compilation. The wall time per search is ``(call wall - compile time) / B``: the amortised cost
+of one search in the batch (a grasp costs ``restarts`` searches: ``wall_per_grasp_s``); the
+compile time is measured with JAX's monitoring events and reported separately.
 
 Output: a Markdown table (paste it into benchmarks/RESULTS.md), one pooled summary line per
 objective, the verdict on the target (>= 90 % physics success with the best objective) and,
@@ -342,49 +350,60 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     from jaxgrasp.evolve import run_batch
     from jaxgrasp.objects import Box, stack_boxes
     from jaxgrasp.physics import validate_many
-    from jaxgrasp.run import build
+    from jaxgrasp.run import build, restart_keys
 
-    seeds, gens = settings["seeds"], settings["generations"]
+    seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
     problem, _, search = build(cfgs[0])  # the search depends on objective + settings only
     boxes = [Box(size=c.size, position=c.position, rotation=c.rotation()) for c in cfgs]
-    seed_keys = jax.vmap(jax.random.key)(jnp.arange(seeds, dtype=jnp.uint32))
+    # [seeds * k]: seed-major, then the k restarts of a seed (k = 1: jax.random.key(seed))
+    seed_keys = jnp.concatenate([restart_keys(s, k) for s in range(seeds)])
 
     def call(case_boxes):
         keys = jnp.concatenate([seed_keys] * len(case_boxes))
-        batch = stack_boxes([b for b in case_boxes for _ in range(seeds)])
+        batch = stack_boxes([b for b in case_boxes for _ in range(seeds * k)])
         with _CompileTimer() as ct:
             t = time.perf_counter()
             res = run_batch(search, keys, batch, num_generations=gens, in_axes=0)
             jax.block_until_ready(res.best_genome)
             wall = time.perf_counter() - t
-        b = len(case_boxes) * seeds
-        return (np.asarray(res.best_genome), np.asarray(res.best_fitness),
-                np.asarray(res.best_feasible), wall, ct.total, b)
+        b = len(case_boxes) * seeds * k
+        # the best of each (case, seed)'s k restarts, ranked as the engine ranks
+        fit = np.asarray(res.best_fitness).reshape(-1, k)
+        feas = np.asarray(res.best_feasible).reshape(-1, k)
+        win = np.asarray(search.best_index(fit, feas))
+        rows = np.arange(win.shape[0])
+        genomes = np.asarray(res.best_genome).reshape(-1, k, *res.best_genome.shape[1:])
+        return (genomes[rows, win], fit[rows, win], feas[rows, win], fit, win, wall,
+                ct.total, b)
 
     calls = []
     if settings["batch"] == "all":
-        log(f"[{objective}] one run_batch call: {len(cases)} cases x {seeds} seeds, "
-            f"population {settings['population']}, {gens} generations")
+        log(f"[{objective}] one run_batch call: {len(cases)} cases x {seeds} seeds x {k} "
+            f"restarts, population {settings['population']}, {gens} generations")
         calls.append((list(range(len(cases))), call(boxes)))
     else:  # the calls share one executable through the persistent cache (see main)
         for i, c in enumerate(cases):
-            log(f"[{objective}] {c['name']}: run_batch of {seeds} seeds")
+            log(f"[{objective}] {c['name']}: run_batch of {seeds} seeds x {k} restarts")
             calls.append(([i], call([boxes[i]])))
 
-    genomes, best_fit, best_feas, call_info = [], [], [], []
-    for idx, (g, f, feas, wall, comp, b) in calls:
+    genomes, best_fit, best_feas, restart_fit, winners, call_info = [], [], [], [], [], []
+    for idx, (g, f, feas, rfit, win, wall, comp, b) in calls:
         genomes.append(g)
         best_fit.append(f)
         best_feas.append(feas)
+        restart_fit.append(rfit)
+        winners.append(win)
         per = max(wall - comp, 0.0) / b
-        call_info.append(dict(cases=[cases[i]["name"] for i in idx], batch=b, wall_s=wall,
-                              compile_s=comp, wall_per_search_s=per))
+        call_info.append(dict(cases=[cases[i]["name"] for i in idx], batch=b, grasps=b // k,
+                              restarts=k, wall_s=wall, compile_s=comp, wall_per_search_s=per,
+                              wall_per_grasp_s=per * k))
         log(f"[{objective}] run_batch B={b}: {wall:.1f} s wall, {comp:.1f} s compiling, "
-            f"{per:.3g} s per search")
+            f"{per:.3g} s per search" + (f", {per * k:.3g} s per grasp" if k > 1 else ""))
     genomes = np.concatenate(genomes)
     best_fit, best_feas = np.concatenate(best_fit), np.concatenate(best_feas)
-    per_search = np.concatenate([[ci["wall_per_search_s"]] * ci["batch"] for ci in call_info])
+    restart_fit, winners = np.concatenate(restart_fit), np.concatenate(winners)
+    per_search = np.concatenate([[ci["wall_per_search_s"]] * ci["grasps"] for ci in call_info])
 
     all_boxes = [b for b in boxes for _ in range(seeds)]
     t = time.perf_counter()
@@ -402,6 +421,9 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     grasps = []
     for i, (q, res) in enumerate(zip(genomes, phys)):
         ci, seed = divmod(i, seeds)
+        extra = {} if k == 1 else dict(
+            restart=int(winners[i]), restart_search_fitness=[_finite(v) for v in restart_fit[i]],
+            wall_per_grasp_s=float(per_search[i] * k))
         grasps.append(dict(
             objective=objective, case=cases[ci]["name"], seed=int(seed),
             joint_angles=np.asarray(q, float).tolist(),
@@ -412,7 +434,7 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             all_touch=bool(ev["all_touch"][i]), contacts=np.asarray(ev["contacts"][i]).tolist(),
             q1=_finite(ev["q1"][i]), force_closure=bool(ev["force_closure"][i]),
             physics_success=bool(res.success), physics=res.to_dict(),
-            wall_per_search_s=float(per_search[i])))
+            wall_per_search_s=float(per_search[i]), **extra))
     return dict(objective=objective, weights=dict(problem.weights),
                 sphere_radius=cfgs[0].sphere_radius, max_penetration=cfgs[0].max_penetration,
                 grasps=grasps,
@@ -441,6 +463,9 @@ def parser() -> argparse.ArgumentParser:
                    "jaxgrasp's, 0.125)")
     p.add_argument("--sphere-radius", type=float,
                    help="virtual-sphere radius, in (default: jaxgrasp's, 0.375)")
+    p.add_argument("--restarts", type=int, default=1, metavar="K",
+                   help="each grasp is the best of K independent searches of its seed, all in "
+                   "the same run_batch call (default 1)")
     p.add_argument("--batch", choices=("all", "case"), default="all",
                    help="'all': one run_batch call per objective (default); 'case': one per case")
     p.add_argument("--quick", action="store_true",
@@ -453,6 +478,7 @@ def _settings(args) -> dict:
     base = QUICK if args.quick else FULL
     s = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in base.items()}
     s.update(processes=max(1, args.processes), batch=args.batch, box_seed=args.box_seed,
+             restarts=args.restarts,
              quick=bool(args.quick), max_penetration=args.max_penetration,
              sphere_radius=args.sphere_radius)
     return s
@@ -471,7 +497,7 @@ def main(argv=None) -> int:
               f"objectives: {', '.join(OBJECTIVES)}; presets: {', '.join(PRESETS)}",
               file=sys.stderr)
         return 2
-    for k in ("seeds", "generations", "population"):
+    for k in ("seeds", "generations", "population", "restarts"):
         if settings[k] < 1 or (k == "population" and settings[k] < 2):
             print(f"benchmarks.quality: error: --{k} must be positive", file=sys.stderr)
             return 2
@@ -513,7 +539,8 @@ def main(argv=None) -> int:
     head = (f"jaxgrasp quality: {settings['seeds']} seeds x {len(cases)} cases "
             f"({len(presets)} presets, {settings['random_boxes']} random boxes), population "
             f"{settings['population']}, {settings['generations']} generations, "
-            f"batch={settings['batch']}{', QUICK' if settings['quick'] else ''}"
+            f"restarts {settings['restarts']}, batch={settings['batch']}"
+            f"{', QUICK' if settings['quick'] else ''}"
             + "".join(f", {k} {settings[k]:g} in" for k in ("max_penetration", "sphere_radius")
                       if settings[k] is not None))
     print(head)

@@ -21,6 +21,7 @@ TOML layout (every key optional; unknown keys are errors)::
     population = 400
     generations = 5000
     seed = 0
+    restarts = 1                   # independent searches; the best one is reported
     ...                            # every field of SearchSettings
 """
 
@@ -60,6 +61,15 @@ class SearchSettings:
     mutation_scale_final: float = 0.01  # annealed exponentially to this by the last generation
     bounds: str = "reflect"
     chunk: int = 250  # generations per compiled chunk (progress, checkpoints); no effect on results
+    restarts: int = 1  # independent searches (one batched call); the best one is reported
+
+    def to_dict(self) -> dict:
+        """The settings as a dict. ``restarts`` only when > 1, so that a single-search run
+        writes (result.json, run_config.json) exactly what versions without it wrote."""
+        d = dataclasses.asdict(self)
+        if d["restarts"] == 1:
+            del d["restarts"]
+        return d
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +88,7 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["weights"] = None if self.weights is None else dict(self.weights)
+        d["search"] = self.search.to_dict()
         return d
 
     @staticmethod
@@ -223,6 +234,7 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
                                      positive=True),
         bounds=_choice("bounds", s.bounds, ["reflect", "clip"]),
         chunk=_number("chunk", s.chunk, integer=True, low=1),
+        restarts=_number("restarts", s.restarts, integer=True, low=1),
     )
     weights = None
     if cfg.weights is not None:

@@ -705,11 +705,24 @@ class GeneticSearch:
             raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
         return self._run(key, int(num_generations), state, args)
 
+    def best_index(self, best_fitness: Array, best_feasible: Array) -> Array:
+        """Index (along the last axis) of the best of a batch of searches.
+
+        ``best_fitness``/``best_feasible`` are ``[..., B]`` (e.g. ``run_batch(...).best_fitness``).
+        The engine's ranking: a search that found a feasible genome beats one that did not, then
+        the better fitness in the search's sense (``maximize``); NaN counts as infeasible; ties
+        go to the smaller index (index 0 when no search found a feasible genome).
+        """
+        return jnp.argmax(self._score(jnp.asarray(best_fitness, jnp.float32),
+                                      jnp.asarray(best_feasible, bool)), axis=-1)
+
     def _batched(self, num_generations: int, axes: tuple, groups: int = 1,
                  chunk: int | None = None) -> Callable:
         """The jitted batched run for :func:`run_batch`, compiled once per setting.
 
-        ``chunk=None`` vmaps all ``B`` searches together.  Otherwise the batch is viewed as
+        Called as ``fn(keys, state, *args)``, ``state`` ``None`` (each search starts from
+        ``init``) or a batched :class:`EvolutionState` to continue.  ``chunk=None`` vmaps all
+        ``B`` searches together.  Otherwise the batch is viewed as
         ``[groups, B / (groups * chunk), chunk]``: ``groups`` (one per device) are vmapped
         (and sharded), inside each the chunks of ``chunk`` vmapped searches run one after
         another (``lax.map``).
@@ -717,23 +730,24 @@ class GeneticSearch:
         cache = self.__dict__.setdefault("_batched_cache", {})
         key = (num_generations, axes, groups, chunk)
         if key not in cache:
-            one = jax.vmap(lambda k, *a: self._run_impl(k, num_generations, None, a),
-                           in_axes=(0, *axes))
+            # ``None`` is an empty pytree: vmap and lax.map pass it through unchanged.
+            one = jax.vmap(lambda k, s, *a: self._run_impl(k, num_generations, s, a),
+                           in_axes=(0, 0, *axes))
             if chunk is None:
                 cache[key] = jax.jit(one)
             else:
-                def chunked(keys, *args):
+                def chunked(keys, state, *args):
                     b = keys.shape[0]
                     view = lambda x: x.reshape(groups, b // (groups * chunk), chunk, *x.shape[1:])
                     batched = [i for i, ax in enumerate(axes) if ax == 0]
-                    data = (keys, *[args[i] for i in batched])
+                    data = (keys, state, *[args[i] for i in batched])
 
                     def per_group(data):
                         def per_chunk(data):
                             full = list(args)
-                            for i, x in zip(batched, data[1:]):
+                            for i, x in zip(batched, data[2:]):
                                 full[i] = x
-                            return one(data[0], *full)
+                            return one(data[0], data[1], *full)
                         return jax.lax.map(per_chunk, data)
 
                     out = jax.vmap(per_group)(jax.tree_util.tree_map(view, data))
@@ -751,13 +765,21 @@ CPU_CHUNK_SIZE = 8  # searches vmapped together on a CPU device (run_batch's def
 
 def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
               in_axes: int | None | tuple = 0, shard: bool = True,
-              chunk_size: int | None | str = "auto") -> RunResult:
+              chunk_size: int | None | str = "auto",
+              state: EvolutionState | None = None) -> RunResult:
     """Run ``B`` independent searches in one call, sharded over all local devices.
+
+    Search ``i`` gives what ``search.run(keys[i], num_generations, *args_i, state=state_i)``
+    gives (up to float32 rounding of the vmapped fitness, see ``chunk_size``).
 
     Args:
       keys: ``[B]`` PRNG keys (``jax.random.split(key, B)``), one per search.
       args: problem data for the fitness; each batched along axis 0 (``in_axes=0``, e.g. B boxes)
         or shared by every search (``None``); a tuple gives one entry per argument.
+      state: ``None`` (each search starts from ``init``), or a batched :class:`EvolutionState`
+        (every leaf ``[B, ...]``, e.g. the ``.state`` of an earlier ``run_batch`` with the same
+        keys) to continue: a batch run in chunks of generations, or resumed from
+        :func:`save_state`/:func:`load_state`, gives the same result as one uninterrupted call.
       shard: spread the batch over ``jax.local_devices()`` along a 1-D mesh axis ``"batch"``. B is
         padded to a multiple of the device count and trimmed afterwards; the results do not
         depend on the number of devices.
@@ -792,6 +814,13 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
     def padded(x):
         return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
 
+    if state is not None:
+        lead = {int(np.shape(x)[0]) if np.ndim(x) else None
+                for x in jax.tree_util.tree_leaves(state)}
+        if lead != {b}:
+            raise ValueError(f"state must be a batched EvolutionState with a leading axis of "
+                             f"{b} (one entry per key)")
+        state = jax.tree_util.tree_map(padded, state)
     keys = padded(keys)
     args = tuple(jax.tree_util.tree_map(padded, arg) if ax == 0 else arg
                  for arg, ax in zip(args, axes))
@@ -801,11 +830,12 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
         batched = NamedSharding(mesh, PartitionSpec("batch"))
         shared = NamedSharding(mesh, PartitionSpec())
         keys = jax.device_put(keys, batched)
+        state = jax.tree_util.tree_map(lambda x: jax.device_put(x, batched), state)
         args = tuple(
             jax.tree_util.tree_map(lambda x: jax.device_put(x, batched), arg) if ax == 0
             else jax.tree_util.tree_map(lambda x: jax.device_put(x, shared), arg)
             for arg, ax in zip(args, axes))
-    out = fn(keys, *args)
+    out = fn(keys, state, *args)
     return jax.tree_util.tree_map(lambda x: x[:b], out)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import os
 import sys
@@ -51,6 +50,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--population", type=int, help="population size (default 400)")
     p.add_argument("--generations", type=int, help="generations (default 5000)")
     p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--restarts", type=int, metavar="K",
+                   help="independent searches, run together; the best is reported (default 1)")
     p.add_argument("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     p.add_argument("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     p.add_argument("--sphere-radius", type=float, help="virtual-sphere radius, in (default 0.375)")
@@ -99,7 +100,7 @@ def config_from_args(args) -> RunConfig:
                  sphere_radius=args.sphere_radius, max_penetration=args.max_penetration,
                  weights=weights or None,
                  search=dict(population=args.population, generations=args.generations,
-                             seed=args.seed, chunk=args.chunk))
+                             seed=args.seed, chunk=args.chunk, restarts=args.restarts))
     return resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
 
 
@@ -179,6 +180,41 @@ def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: 
                   json.dumps(cfg.to_dict(), indent=2))
 
 
+def restart_keys(seed: int, restarts: int):
+    """``[restarts]`` PRNG keys, one per independent search: ``[key(seed)]`` for one search (what
+    ``--seed`` has always meant), ``split(key(seed), restarts)`` for more."""
+    import jax
+
+    key = jax.random.key(seed)
+    return key[None] if restarts == 1 else jax.random.split(key, restarts)
+
+
+def is_batched(state) -> bool:
+    """Whether ``state`` holds several restarts (every leaf with a leading ``[K]`` axis)."""
+    return state.population.ndim == 3
+
+
+def best_restart(search, state) -> int:
+    """The winning restart of a batched state: the engine's ranking (feasible first, then the
+    best fitness so far; ties to the first restart), see ``GeneticSearch.best_index``."""
+    return int(search.best_index(state.best_fitness, state.best_feasible))
+
+
+def restart_state(state, i: int):
+    """Restart ``i`` of a batched state (an ordinary single-search state)."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x[i], state)
+
+
+def restart_history(history: dict, i: int, restarts: int) -> dict:
+    """Restart ``i``'s columns of a restarts history (each entry per generation a ``[K]`` row)."""
+    import numpy as np
+
+    return {k: np.asarray(v, float).reshape(-1, restarts)[:, i].tolist()
+            for k, v in history.items()}
+
+
 def load_checkpoint(directory: str):
     import numpy as np
 
@@ -195,6 +231,10 @@ def load_checkpoint(directory: str):
         raise ConfigError(f"--resume {directory}: no checkpoint there ({e.filename})") from None
     except (ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
         raise ConfigError(f"--resume {directory}: unreadable checkpoint ({e})") from None
+    k = cfg.search.restarts
+    if is_batched(state) != (k > 1) or (k > 1 and state.population.shape[0] != k):
+        raise ConfigError(f"--resume {directory}: unreadable checkpoint (its state does not hold "
+                          f"the {k} restart(s) of run_config.json)")
     return cfg, state, history, wall
 
 
@@ -202,40 +242,72 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
                 checkpoint_dir=None, wall_before=0.0):
     """Run the GA in chunks of ``cfg.search.chunk`` generations (results do not depend on it).
 
+    With ``restarts`` K > 1 the K searches (keys :func:`restart_keys`) advance together, each
+    chunk one ``run_batch`` call continuing the batched state; the history then holds, per
+    generation, a row of K values.
+
     Returns ``(state, history dict, wall seconds, interrupted)``.
     """
     import jax
     import numpy as np
 
+    from jaxgrasp import evolve
+
     s = cfg.search
-    key = jax.random.key(s.seed)
     history = history or {"best": [], "mean": [], "feasible_fraction": []}
     t0 = time.perf_counter()
-    if state is None:
-        state = search.init(jax.random.split(key)[0], box)  # the same key run() would use
+    if s.restarts == 1:
+        key = jax.random.key(s.seed)
+        if state is None:
+            state = search.init(jax.random.split(key)[0], box)  # the same key run() would use
+
+        def advance(state, n):
+            return search.run(key, n, box, state=state)
+
+        def best(state):
+            return float(state.best_fitness)
+    else:
+        keys = restart_keys(s.seed, s.restarts)
+        if state is None:  # each restart's init key is the one run() would use
+            init_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
+            state = jax.vmap(search.init, in_axes=(0, None))(init_keys, box)
+
+        def advance(state, n):
+            return evolve.run_batch(search, keys, box, num_generations=n, in_axes=None,
+                                    state=state)
+
+        def best(state):
+            return float(state.best_fitness[best_restart(search, state)])
     bar = _Progress(s.generations, progress)
-    done = int(state.generation)
+    done = int(np.max(state.generation))
     interrupted = False
     try:
         while done < s.generations:
             n = min(s.chunk, s.generations - done)
-            res = search.run(key, n, box, state=state)
+            res = advance(state, n)
             jax.block_until_ready(res.state)
             state = res.state
-            for k in history:
-                history[k].extend(np.asarray(getattr(res.history, k)).tolist())
-            done = int(state.generation)
+            for k in history:  # [n], or [K, n] for restarts: stored per generation
+                history[k].extend(np.asarray(getattr(res.history, k)).T.tolist())
+            done = int(np.max(state.generation))
             if checkpoint_dir:
                 save_checkpoint(checkpoint_dir, cfg, state, history,
                                 wall_before + time.perf_counter() - t0)
-            bar.update(done, float(state.best_fitness))
+            bar.update(done, best(state))
     except KeyboardInterrupt:
         interrupted = True
     bar.close()
     return state, history, wall_before + time.perf_counter() - t0, interrupted
 
 
-def report(cfg: RunConfig, problem, box, search, state, history, wall: float) -> dict:
+def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
+           restarts=None) -> dict:
+    """The result.json dict of the best grasp in ``state`` (one search).
+
+    ``restarts``: for ``restarts`` K > 1, the batched state of all K searches (``state`` and
+    ``history`` are then the winner's); adds ``restarts``, ``best_restart`` and the
+    per-restart best fitness, and counts every restart's evaluations.
+    """
     import jax
     import numpy as np
 
@@ -247,8 +319,8 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float) ->
     kin = ev["kinematics"]
     comps = {k: float(v) for k, v in ev["components"].items()}
     weights = dict(problem.weights)
-    evaluations = int(state.evaluations)
-    return {
+    evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
+    result = {
         "jaxgrasp_version": jaxgrasp.__version__,
         "jax_version": jax.__version__,
         "device": str(jax.devices()[0].device_kind),
@@ -273,13 +345,20 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float) ->
         "population": cfg.search.population,
         "generations": int(state.generation),
         "seed": cfg.search.seed,
-        "search": dataclasses.asdict(cfg.search),
+        "search": cfg.search.to_dict(),
         "objective": cfg.objective,
         "evaluations": evaluations,
         "wall_time_s": wall,
         "evaluations_per_s": evaluations / wall if wall > 0 else None,
         "history_final": {k: (v[-1] if v else None) for k, v in history.items()},
     }
+    if restarts is not None:
+        fit = np.asarray(restarts.best_fitness, float)
+        result.update(
+            restarts=int(fit.shape[0]), best_restart=best_restart(search, restarts),
+            restart_best_fitness=[float(v) if np.isfinite(v) else None for v in fit],
+            restart_best_feasible=np.asarray(restarts.best_feasible, bool).tolist())
+    return result
 
 
 def grasp_quality(problem, q, box) -> dict:
@@ -322,6 +401,10 @@ def summary(result: dict) -> str:
         lines.append(f"  quality: Q1 {qual['epsilon']:.4f}, force closure "
                      f"{'yes' if qual['force_closure'] else 'no'}, "
                      f"{qual['fingers_touching']} fingertips touching")
+    if result.get("restarts"):
+        fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
+        lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "
+                     f"(best fitness per restart: {fits})")
     lines.append(f"  wall time {result['wall_time_s']:.2f} s (compilation included), "
                  f"{result['evaluations']} evaluations ({eps / 1e6:.2f} M/s)" if eps else "")
     return "\n".join(line for line in lines if line)
@@ -371,10 +454,16 @@ def main(argv=None) -> int:
     if interrupted:
         where = out or INTERRUPT_DIR
         save_checkpoint(where, cfg, state, history, wall)
-        print(f"jaxgrasp.run: interrupted at generation {int(state.generation)}; checkpoint in "
-              f"{where}/. Resume with: python -m jaxgrasp.run --resume {where}", file=sys.stderr)
+        print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
+              f"checkpoint in {where}/. Resume with: python -m jaxgrasp.run --resume {where}",
+              file=sys.stderr)
         return 130
-    result = report(cfg, problem, box, search, state, history, wall)
+    restarts = None
+    if cfg.search.restarts > 1:  # report, plot and write the winning restart
+        restarts, w = state, best_restart(search, state)
+        state = restart_state(state, w)
+        history = restart_history(history, w, cfg.search.restarts)
+    result = report(cfg, problem, box, search, state, history, wall, restarts=restarts)
     if args.validate:
         from jaxgrasp.validate import validate_result
 

@@ -391,6 +391,49 @@ def test_run_batch_rejects_bad_chunk_size(search, bad):
                   chunk_size=bad)
 
 
+@pytest.mark.parametrize("chunk", [None, 2])
+def test_run_batch_continues_a_batched_state(search, chunk, tmp_path):
+    """``run_batch(state=...)`` continues every search: a batch split into calls of fewer
+    generations, saved and loaded between them, equals one call (B = 3 with chunk 2 pads the
+    state too), and search i is ``search.run(keys[i])``."""
+    keys = jax.random.split(jax.random.key(5), 3)
+    whole = run_batch(search, keys, num_generations=20, chunk_size=chunk)
+    part = run_batch(search, keys, num_generations=8, chunk_size=chunk)
+    path = tmp_path / "batch.npz"
+    save_state(path, part.state)
+    rest = run_batch(search, keys, num_generations=12, chunk_size=chunk, state=load_state(path))
+    assert rest.state.population.shape == (3, 64, 9)
+    np.testing.assert_array_equal(rest.state.generation, [20, 20, 20])
+    assert tree_equal(rest.state, whole.state)
+    np.testing.assert_array_equal(
+        np.concatenate([part.history.best, rest.history.best], axis=1), whole.history.best)
+    for i in range(3):  # another compiled program: float32 rounding (see the test above)
+        single = search.run(keys[i], 20)
+        np.testing.assert_allclose(rest.best_genome[i], single.best_genome, atol=1e-5)
+        np.testing.assert_allclose(rest.best_fitness[i], single.best_fitness, rtol=1e-5)
+
+
+def test_run_batch_rejects_a_state_of_another_batch(search):
+    keys = jax.random.split(jax.random.key(0), 2)
+    single = search.init(keys[0])
+    with pytest.raises(ValueError, match="leading axis of 2"):
+        run_batch(search, keys, num_generations=2, state=single)
+
+
+def test_best_index_ranks_as_the_engine():
+    """Feasible first, then the better fitness in the search's sense; NaN is infeasible; ties
+    go to the first; nothing feasible gives 0; batched over leading axes."""
+    s = GeneticSearch(shifted_sphere, LO, HI, population_size=8)
+    fit = jnp.array([3.0, 5.0, 5.0, 9.0, jnp.nan])
+    feas = jnp.array([True, True, True, False, True])
+    assert int(s.best_index(fit, feas)) == 1
+    assert int(s.best_index(jnp.full(3, -jnp.inf), jnp.zeros(3, bool))) == 0
+    low = GeneticSearch(shifted_sphere, LO, HI, population_size=8, maximize=False)
+    assert int(low.best_index(fit, feas)) == 0
+    np.testing.assert_array_equal(
+        s.best_index(np.array([[1.0, 2.0], [4.0, 3.0]]), np.ones((2, 2), bool)), [1, 0])
+
+
 SHARD_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np, sys
     from jaxgrasp.evolve import GeneticSearch, run_batch

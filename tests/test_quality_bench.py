@@ -82,6 +82,29 @@ def test_quick_run_json(tmp_path, capsys):
     assert doc["runs"]["paper"]["calls"][0]["batch"] == 2
 
 
+def test_restarts_each_grasp_is_the_best_of_k(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    rc = quality.main(["--quick", "--restarts", "2", "--seeds", "2", "--random-boxes", "0",
+                       "--generations", "10", "--population", "16", "--processes", "1",
+                       "--objectives", "paper", "--presets", "small", "--json", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "restarts 2" in printed.splitlines()[0]
+    doc = json.loads(out.read_text())
+    assert doc["settings"]["restarts"] == 2
+    call = doc["runs"]["paper"]["calls"][0]
+    assert call["batch"] == 4 and call["grasps"] == 2 and call["restarts"] == 2  # ONE call
+    assert call["wall_per_grasp_s"] == pytest.approx(2 * call["wall_per_search_s"])
+    assert [g["seed"] for g in doc["grasps"]] == [0, 1]
+    for g in doc["grasps"]:
+        fits = g["restart_search_fitness"]
+        assert len(fits) == 2 and g["restart"] in (0, 1)
+        assert g["search_fitness"] == fits[g["restart"]]
+        if g["search_feasible"]:  # the winner is the better one (ties to the first)
+            assert g["restart"] == int(np.argmax([-np.inf if v is None else v for v in fits]))
+
+
 def test_bad_arguments():
     assert quality.main(["--objectives", "nope"]) == 2
     assert quality.main(["--presets", "", "--random-boxes", "0"]) == 2
+    assert quality.main(["--restarts", "0", "--quick"]) == 2

@@ -121,6 +121,10 @@ seed = 3
     (["--hand", "shadow"], "hand must be one of"),
     (["--bogus"], "unrecognized arguments"),
     (["--resume", "/nonexistent"], "no checkpoint"),
+    (["--restarts", "0"], "restarts must be >= 1, got 0"),
+    (["--restarts", "-3"], "restarts must be >= 1, got -3"),
+    (["--restarts", "2.5"], "argument --restarts: invalid int value: '2.5'"),
+    (["--restarts", "two"], "argument --restarts: invalid int value: 'two'"),
 ])
 def test_bad_input_is_one_clear_line(args, message, capsys):
     code, out, err = run_cli(args, capsys)
@@ -135,6 +139,11 @@ def test_bad_input_is_one_clear_line(args, message, capsys):
     ("[object]\nsize = [1, 2]\n", "size must be three numbers"),
     ("[weights]\nsphere_area = 'big'\n", "must be a number"),
     ("colour = 'red'\n", "unknown key 'colour'"),
+    ("[search]\nrestarts = 0\n", "restarts must be >= 1, got 0"),
+    ("[search]\nrestarts = -1\n", "restarts must be >= 1, got -1"),
+    ("[search]\nrestarts = 2.5\n", "restarts must be an integer, got 2.5"),
+    ("[search]\nrestarts = 'many'\n", "restarts must be a number"),
+    ("[search]\nrestarts = true\n", "restarts must be a number"),
 ])
 def test_bad_toml_is_one_clear_line(tmp_path, text, message, capsys):
     path = tmp_path / "bad.toml"
@@ -185,3 +194,127 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     assert proc.returncode == 130, err
     assert "Resume with: python -m jaxgrasp.run --resume" in err and "Traceback" not in err
     assert (out / "run_config.json").exists()
+
+
+# -- restarts: the best of K independent searches --------------------------------------------
+TINY = ["--population", "16", "--generations", "10", "--chunk", "5", "--no-progress"]
+K = 3
+
+
+@pytest.fixture(scope="module")
+def restarts_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("restarts")
+    assert cli.main([*TINY, "--restarts", str(K), "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """``(problem, box, search)`` of the TINY settings (one search object: compiled once)."""
+    return cli.build(cli.config_from_args(cli.parser().parse_args(TINY)))
+
+
+def _history(directory):
+    with open(os.path.join(directory, "history.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def test_restarts_one_is_todays_run(tmp_path, small_run, tiny):
+    """--restarts 1 (the default) is the single search of --seed, written as before."""
+    import jax
+
+    out = tmp_path / "one"
+    assert cli.main([*TINY, "--restarts", "1", "--out", str(out), "--no-plots"]) == 0
+    r = result_of(out)
+    assert set(r) == set(result_of(small_run))  # the same fields as a run without the flag
+    assert set(r["search"]) == set(result_of(small_run)["search"])
+    assert "restarts" not in r and "restarts" not in r["search"]
+    with open(out / "run_config.json") as f:
+        assert "restarts" not in json.load(f)["search"]  # readable by earlier versions
+    # the grasp and history of the engine's search.run with jax.random.key(seed)
+    problem, box, search = tiny
+    single = search.run(jax.random.key(0), 10, box)
+    assert r["joint_angles"] == np.asarray(single.best_genome, float).tolist()
+    assert r["evaluations"] == int(single.state.evaluations)
+    np.testing.assert_allclose([float(row["best"]) for row in _history(out)],
+                               single.history.best, rtol=1e-6)
+
+
+def test_restarts_report_the_best_search(restarts_run, tiny):
+    """The winner is the engine's argmax over the K searches, and its grasp is what one search
+    with its key (restart_keys(seed, K)[winner]) finds."""
+    r = result_of(restarts_run)
+    assert r["restarts"] == K and r["search"]["restarts"] == K
+    assert len(r["restart_best_fitness"]) == K and len(r["restart_best_feasible"]) == K
+    score = [f if ok and f is not None else -np.inf
+             for f, ok in zip(r["restart_best_fitness"], r["restart_best_feasible"])]
+    w = r["best_restart"]
+    assert w == int(np.argmax(score))
+    assert r["fitness"] == pytest.approx(r["restart_best_fitness"][w], rel=1e-5, abs=1e-6)
+    problem, box, search = tiny
+    keys = cli.restart_keys(0, K)
+    singles = [search.run(keys[i], 10, box) for i in range(K)]
+    assert r["joint_angles"] == np.asarray(singles[w].best_genome, float).tolist()
+    np.testing.assert_allclose(r["restart_best_fitness"],
+                               [float(s.best_fitness) for s in singles], rtol=1e-5, atol=1e-6)
+    assert r["evaluations"] == sum(int(s.state.evaluations) for s in singles)
+    assert r["generations"] == 10
+    rows = _history(restarts_run)  # the winning restart's history
+    assert len(rows) == 10
+    np.testing.assert_allclose([float(row["best"]) for row in rows], singles[w].history.best,
+                               rtol=1e-5, atol=1e-6)
+    assert (restarts_run / "convergence.png").exists() and (restarts_run / "grasp.png").exists()
+
+
+def test_restarts_interrupt_and_resume_equal_uninterrupted(tmp_path, monkeypatch, capsys,
+                                                           restarts_run):
+    from jaxgrasp import evolve
+    from jaxgrasp.evolve import load_state
+
+    original = evolve.run_batch
+    calls = {"n": 0}
+
+    def flaky(*a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(*a, **kw)
+
+    monkeypatch.setattr(evolve, "run_batch", flaky)
+    out = tmp_path / "interrupted"
+    code, _, err = run_cli([*TINY, "--restarts", str(K), "--out", str(out), "--no-plots"],
+                           capsys)
+    assert code == 130 and "interrupted at generation 5" in err and f"--resume {out}" in err
+    saved = load_state(out / "checkpoint.npz")
+    assert saved.population.shape[0] == K and list(saved.generation) == [5] * K
+    monkeypatch.setattr(evolve, "run_batch", original)
+    code, _, _ = run_cli(["--resume", str(out), "--no-progress", "--no-plots"], capsys)
+    assert code == 0
+    resumed, whole = result_of(out), result_of(restarts_run)
+    for key in ("joint_angles", "fitness", "restarts", "best_restart", "restart_best_fitness",
+                "restart_best_feasible", "evaluations", "generations"):
+        assert resumed[key] == whole[key], key
+    assert _history(out) == _history(restarts_run)
+
+
+def test_resume_rejects_a_checkpoint_of_other_restarts(tmp_path, capsys, restarts_run):
+    import shutil
+
+    out = tmp_path / "r"
+    shutil.copytree(restarts_run, out)
+    config = json.loads((out / "run_config.json").read_text())
+    config["search"]["restarts"] = 4
+    (out / "run_config.json").write_text(json.dumps(config))
+    code, _, err = run_cli(["--resume", str(out)], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "does not hold the 4 restart(s)" in err
+
+
+def test_restarts_from_toml(tmp_path):
+    from jaxgrasp.config import load_toml, resolve
+
+    path = tmp_path / "r.toml"
+    path.write_text("[search]\nrestarts = 4\n")
+    assert resolve(toml=load_toml(path)).search.restarts == 4
+    assert resolve(toml=load_toml(path), flags={"search": {"restarts": 2}}).search.restarts == 2
+    assert resolve().search.restarts == 1
