@@ -181,12 +181,19 @@ def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: 
 
 
 def restart_keys(seed: int, restarts: int):
-    """``[restarts]`` PRNG keys, one per independent search: ``[key(seed)]`` for one search (what
-    ``--seed`` has always meant), ``split(key(seed), restarts)`` for more."""
+    """``[restarts]`` PRNG keys, one per independent search.  The first is ``key(seed)`` (what
+    ``--seed`` has always meant), so the best of K includes the single search of that seed;
+    the others are ``split(fold_in(key(seed), 2**31 - 1), restarts - 1)`` (a stream the engine
+    never draws from ``key(seed)``: it splits it in two and folds generation numbers into
+    the halves)."""
     import jax
+    import jax.numpy as jnp
 
     key = jax.random.key(seed)
-    return key[None] if restarts == 1 else jax.random.split(key, restarts)
+    if restarts == 1:
+        return key[None]
+    others = jax.random.split(jax.random.fold_in(key, 2**31 - 1), restarts - 1)
+    return jnp.concatenate([key[None], others])
 
 
 def is_batched(state) -> bool:

@@ -253,6 +253,11 @@ def test_restarts_report_the_best_search(restarts_run, tiny):
     assert r["fitness"] == pytest.approx(r["restart_best_fitness"][w], rel=1e-5, abs=1e-6)
     problem, box, search = tiny
     keys = cli.restart_keys(0, K)
+    import jax
+
+    data = [tuple(np.ravel(jax.random.key_data(k)).tolist()) for k in keys]
+    assert data[0] == tuple(np.ravel(jax.random.key_data(jax.random.key(0))).tolist())
+    assert len(set(data)) == K  # restart 0 is the seed's own search, the others differ
     singles = [search.run(keys[i], 10, box) for i in range(K)]
     assert r["joint_angles"] == np.asarray(singles[w].best_genome, float).tolist()
     np.testing.assert_allclose(r["restart_best_fitness"],
