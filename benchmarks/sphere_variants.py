@@ -3,8 +3,8 @@
     python -m benchmarks.sphere_variants [--generations 2000] [--sizes 400 400000] [--json F]
 
 The term is computed per finger, with a ``lax.cond`` on the box choosing the near-face form
-(every half extent >= every sphere radius) or the six-face form on the CPU, and the six-face
-form elsewhere (``jaxgrasp.fitness._sphere_areas``). This script times, on whatever device
+(every half extent >= every sphere radius) or the six-face form
+(``jaxgrasp.fitness._sphere_areas``). This script times, on whatever device
 jax uses, the paper run (population 400, ``--generations``, microseconds per generation) and
 the population fitness at ``--sizes`` (evaluations per second) for: ``default`` (what the
 library runs on this device), ``cond`` (the cond form forced), ``six`` (the six-face form

@@ -314,8 +314,8 @@ def _sphere_areas(h, p, radius):
     ``radius`` ``[..., F]``.  When every half extent is at least every radius (all presets
     and most objects) the face of axis ``a`` on the far side of a centre lies at distance
     ``|p_a| + h_a >= R`` and holds no area, so only the three near faces are computed (half
-    of the six-face work); on the CPU a ``lax.cond`` on the box picks that form or the
-    general one (both exact), elsewhere the six-face form runs.  The cond's operands are one array per finger and coordinate: under
+    of the six-face work); a ``lax.cond`` on the box picks that form or the general one, so
+    both are exact.  The cond's operands are one array per finger and coordinate: under
     ``vmap`` its batch axis is then the only axis (a ``[P, F]`` operand would make the small
     finger axis the minor one, which XLA:CPU vectorises poorly).
     """
@@ -327,40 +327,32 @@ def _sphere_areas(h, p, radius):
     known = _static_value(thick)
     if known is not None:
         return list((_areas_near if known else _areas_six)(hs, ps, rs))
-    # The cond pays on the CPU (2.4x faster generations); on a GPU a conditional inside the
-    # generation loop costs a device-to-host read of the predicate, so there the six-face
-    # form runs (the same arithmetic as the near-face form where it matters, fused).
-    on_cpu = lambda *a: jax.lax.cond(thick, _areas_near, _areas_six, *a)
-    return list(jax.lax.platform_dependent(hs, ps, rs, cpu=on_cpu, default=_areas_six))
+    return list(jax.lax.cond(thick, _areas_near, _areas_six, hs, ps, rs))
 
 
-def _areas_near(hs, ps, rs):
-    """:func:`_sphere_areas` when ``h_a >= R``: the near face of each axis."""
+def _areas(hs, ps, rs, near: bool):
+    """Per-finger areas of :func:`_sphere_areas`: the near face of each axis (``near``, exact
+    when ``h_a >= R``) or both faces."""
     out = []
     for pf, r in zip(ps, rs, strict=True):
         total = 0.0
         for a in range(3):
             b, c = (a + 1) % 3, (a + 2) % 3
-            ad = jnp.abs(jnp.abs(pf[a]) - hs[a])
-            total = total + _disc_rect((r - ad) * (r + ad), -hs[b] - pf[b], hs[b] - pf[b],
-                                       -hs[c] - pf[c], hs[c] - pf[c])
-        out.append(total)
-    return tuple(out)
-
-
-def _areas_six(hs, ps, rs):
-    """:func:`_sphere_areas` for any box: all six faces."""
-    out = []
-    for pf, r in zip(ps, rs, strict=True):
-        total = 0.0
-        for a in range(3):
-            b, c = (a + 1) % 3, (a + 2) % 3
-            for gap in (pf[a] - hs[a], -pf[a] - hs[a]):
+            gaps = (jnp.abs(pf[a]) - hs[a],) if near else (pf[a] - hs[a], -pf[a] - hs[a])
+            for gap in gaps:
                 ad = jnp.abs(gap)
                 total = total + _disc_rect((r - ad) * (r + ad), -hs[b] - pf[b],
                                            hs[b] - pf[b], -hs[c] - pf[c], hs[c] - pf[c])
         out.append(total)
     return tuple(out)
+
+
+def _areas_near(hs, ps, rs):
+    return _areas(hs, ps, rs, near=True)
+
+
+def _areas_six(hs, ps, rs):
+    return _areas(hs, ps, rs, near=False)
 
 
 def _face_areas_six(h, p, radius):

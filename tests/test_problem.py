@@ -160,11 +160,16 @@ def test_compiled_fitness_matches_components_and_plain():
     pb = PROBLEM
     q = jax.random.uniform(jax.random.key(7), (len(boxes), 1500, *pb.genome_shape),
                            minval=pb.lower, maxval=pb.upper)
-    over_boxes = lambda f: jax.jit(jax.vmap(jax.vmap(f, in_axes=(0, None))))
-    value, feasible = over_boxes(pb.fitness)(q, stack_boxes(boxes))
-    out = over_boxes(pb.evaluate)(q, stack_boxes(boxes))
-    expect = sum(w * np.asarray(out["components"][k]) for k, w in pb.weights.items())
-    np.testing.assert_allclose(value, expect, rtol=1e-5, atol=1e-5)
+    over_boxes = jax.jit(jax.vmap(jax.vmap(pb.fitness, in_axes=(0, None))))
+    value, feasible = jax.block_until_ready(over_boxes(q, stack_boxes(boxes)))
+    # the components one box at a time (each its own compiled call): the same arithmetic as
+    # the fused program above, compiled separately
+    components = jax.jit(jax.vmap(lambda g, box: pb.evaluate(g, box)["components"],
+                                  in_axes=(0, None)))
+    for b, box in enumerate(boxes):
+        out = jax.block_until_ready(components(q[b], box))
+        expect = sum(w * np.asarray(out[k]) for k, w in pb.weights.items())
+        np.testing.assert_allclose(value[b], expect, rtol=1e-5, atol=1e-5)
     for b, box in enumerate(boxes):
         v, f = pb.fitness(q[b, 11 * b], box)
         np.testing.assert_allclose(v, value[b, 11 * b], rtol=1e-5, atol=1e-5)
