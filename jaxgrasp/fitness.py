@@ -304,59 +304,6 @@ def _face_areas_local(h, p, radius):
     ``rho^2 = R^2 - d^2 = (R - |d|)(R + |d|)``, disc centre ``(p_b, p_c)`` in the face plane,
     face rectangle ``[-h_b, h_b] × [-h_c, h_c]``.
     """
-    return _face_areas_six(h, p, radius)
-
-
-def _sphere_areas(h, p, radius):
-    """Box surface area inside each sphere: a list of ``F`` arrays ``[...]``, in^2.
-
-    ``h``: half extents ``[3]``; ``p``: box-frame centres, 3-tuple of ``[..., F]``;
-    ``radius`` ``[..., F]``.  When every half extent is at least every radius (all presets
-    and most objects) the face of axis ``a`` on the far side of a centre lies at distance
-    ``|p_a| + h_a >= R`` and holds no area, so only the three near faces are computed (half
-    of the six-face work); a ``lax.cond`` on the box picks that form or the general one, so
-    both are exact.  The cond's operands are one array per finger and coordinate: under
-    ``vmap`` its batch axis is then the only axis (a ``[P, F]`` operand would make the small
-    finger axis the minor one, which XLA:CPU vectorises poorly).
-    """
-    num = p[0].shape[-1]
-    hs = tuple(h[a] for a in range(3))
-    ps = tuple(tuple(p[a][..., f] for a in range(3)) for f in range(num))
-    rs = tuple(radius[..., f] for f in range(num))
-    thick = jnp.all(jnp.stack(hs)[:, None] >= jnp.stack([jnp.max(r) for r in rs])[None])
-    known = _static_value(thick)
-    if known is not None:
-        return list((_areas_near if known else _areas_six)(hs, ps, rs))
-    return list(jax.lax.cond(thick, _areas_near, _areas_six, hs, ps, rs))
-
-
-def _areas(hs, ps, rs, near: bool):
-    """Per-finger areas of :func:`_sphere_areas`: the near face of each axis (``near``, exact
-    when ``h_a >= R``) or both faces."""
-    out = []
-    for pf, r in zip(ps, rs, strict=True):
-        total = 0.0
-        for a in range(3):
-            b, c = (a + 1) % 3, (a + 2) % 3
-            gaps = (jnp.abs(pf[a]) - hs[a],) if near else (pf[a] - hs[a], -pf[a] - hs[a])
-            for gap in gaps:
-                ad = jnp.abs(gap)
-                total = total + _disc_rect((r - ad) * (r + ad), -hs[b] - pf[b],
-                                           hs[b] - pf[b], -hs[c] - pf[c], hs[c] - pf[c])
-        out.append(total)
-    return tuple(out)
-
-
-def _areas_near(hs, ps, rs):
-    return _areas(hs, ps, rs, near=True)
-
-
-def _areas_six(hs, ps, rs):
-    return _areas(hs, ps, rs, near=False)
-
-
-def _face_areas_six(h, p, radius):
-    """:func:`_face_areas_local`, all six faces (any box)."""
     # one [..., 6] computation for all faces: under vmap XLA fuses it into a few loops
     # (separate per-axis pieces made it re-run the producers inside every consumer)
     gap = _per_face(p, 0) * jnp.asarray(_SIGNS6, p.dtype) - _per_face(h, 0)
@@ -593,11 +540,7 @@ def sphere_area_term(ctx: GraspContext) -> jax.Array:
     ``sum_f sphere_area(box, tip_f, R_f)``, in^2 (one sphere per finger, centred on the
     fingertip centre, radius ``params.sphere_radius``).  Maximise.
     """
-    g = _geom(ctx)
-    parts = getattr(g, "_parts", None)
-    if parts is None:
-        return jnp.sum(g.face_areas)
-    return sum(_sphere_areas(ctx.box.half_extents, parts.p, g.radius))
+    return jnp.sum(_geom(ctx).face_areas)
 
 
 def _roles(ctx: GraspContext):
@@ -1068,15 +1011,6 @@ def _segment_box_gap2_c(a, b, h, eps: float = 1e-12):
     t_star = jnp.clip(t_lo + jnp.clip(step, 0.0, 1.0) * (t_hi - t_lo), 0.0, 1.0)
     e = excess(t_star)
     return e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
-
-
-def _static_value(x):
-    """``bool(x)`` when ``x`` is known at trace time, else ``None``."""
-    try:
-        return bool(np.all(np.asarray(x)))
-    except (TypeError, jax.errors.TracerArrayConversionError,
-            jax.errors.ConcretizationTypeError):
-        return None
 
 
 def _static_greater(x, y) -> bool:

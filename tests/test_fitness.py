@@ -183,34 +183,6 @@ def test_sphere_area_float32_against_quadrature():
     assert np.all(np.abs(got - ref) <= 1e-4 * ref + 2e-5 * radius**2)
 
 
-@pytest.mark.parametrize("size", [(1.0, 1.0, 6.0), (2.0, 1.5, 1.0),   # thick: near faces
-                                  (0.5, 0.6, 2.0), (0.3, 0.3, 0.3)])  # thin: six faces
-def test_sphere_area_term_fast_path_against_quadrature(size):
-    """The term's per-finger form (near faces only when every half extent >= R, picked by a
-    lax.cond on the box) equals the float64 quadrature, whether the box is known at trace
-    time (no cond), traced (cond) or batched by vmap (both branches, select)."""
-    rng = np.random.default_rng(3)
-    rot = random_rotations(1, 11)[0]
-    box = Box(size=size, position=(0.2, -0.1, 3.0), rotation=rot)
-    radius = np.array([0.375, 0.3, 0.45])
-    tips = np.array([0.2, -0.1, 3.0]) + rng.uniform(-1.0, 1.0, (64, 3, 3)) * (
-        np.asarray(size) / 2 + 0.45)
-    ref = np.array([[sphere_area_ref(size, box.position, rot, t[f], radius[f]) for f in range(3)]
-                    for t in tips]).sum(axis=1)
-    assert (ref > 0).mean() > 0.5
-    parts = lambda b, t: tuple(x for x in jnp.moveaxis(fit.to_local(b, t), -1, 0))
-    term = lambda b, t: sum(fit._sphere_areas(b.half_extents, parts(b, t), jnp.asarray(radius)))
-    tips32 = jnp.asarray(tips, jnp.float32)
-    static = np.array([term(box, t) for t in tips32[:8]])
-    traced = jax.jit(jax.vmap(term, in_axes=(None, 0)))(box, tips32)
-    boxes = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (64, *jnp.shape(x))), box)
-    batched = jax.jit(jax.vmap(term))(boxes, tips32)
-    tol = dict(rtol=1e-4, atol=3e-5)
-    np.testing.assert_allclose(static, ref[:8], **tol)
-    np.testing.assert_allclose(traced, ref, **tol)
-    np.testing.assert_allclose(batched, ref, **tol)
-
-
 POSES = [
     (np.zeros(3), np.eye(3)),
     (np.array([0.3, -1.2, 2.0]), random_rotations(1, 7)[0]),
