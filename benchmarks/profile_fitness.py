@@ -2,7 +2,8 @@
 
     PYTHONPATH=. python benchmarks/profile_fitness.py [--batch 796 40000] [--repeats 200]
 
-Times the full default :class:`~jaxgrasp.problem.GraspProblem` fitness on random genomes
+Times the full default :class:`~jaxgrasp.problem.GraspProblem` fitness (with the
+``FitnessParams.thick_box`` promise the CLI makes for this box) on random genomes
 (uniform in the joint limits) and, separately, the forward kinematics alone, every term alone
 (no rules) and every rule alone (no terms).  Each row is the median (and the minimum) over
 many repeats of one compiled call, since other processes may load the machine; the table
@@ -48,19 +49,21 @@ def _population_fitness(problem):
     return jax.jit(fn)
 
 
-def _cases():
-    full = GraspProblem()
+def _cases(thick: bool):
+    params = fit.FitnessParams(thick_box=thick)
+    full = GraspProblem(params=params)
     yield "fitness (all terms + rules)", full
     yield "kinematics only", GraspProblem(
-        weights={}, rules=(), extra_terms={"fk": lambda c: jnp.sum(c.kin.segment_ends)
-                                           + jnp.sum(c.kin.distal_directions)})
-    yield "terms only (no rules)", GraspProblem(rules=())
-    yield "rules only (no terms)", GraspProblem(weights={})
+        params=params, weights={}, rules=(),
+        extra_terms={"fk": lambda c: jnp.sum(c.kin.segment_ends)
+                     + jnp.sum(c.kin.distal_directions)})
+    yield "terms only (no rules)", GraspProblem(params=params, rules=())
+    yield "rules only (no terms)", GraspProblem(params=params, weights={})
     for name in fit.TERMS:
         if name in full.weights:
-            yield f"  term {name}", GraspProblem(weights={name: 1.0}, rules=())
+            yield f"  term {name}", GraspProblem(params=params, weights={name: 1.0}, rules=())
     for name in fit.DEFAULT_RULES:
-        yield f"  rule {name}", GraspProblem(weights={}, rules=(name,))
+        yield f"  rule {name}", GraspProblem(params=params, weights={}, rules=(name,))
 
 
 def main() -> None:
@@ -69,9 +72,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=200,
                     help="repeats at the first batch size (scaled down for larger batches)")
     ap.add_argument("--only-full", action="store_true", help="time the full fitness only")
+    ap.add_argument("--six-faces", action="store_true",
+                    help="without the FitnessParams.thick_box promise (the CLI makes it for "
+                         "this box): the general six-face sphere area")
     args = ap.parse_args()
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}")
-    cases = list(_cases())
+    cases = list(_cases(thick=not args.six_faces))
     if args.only_full:
         cases = cases[:1]
     for batch in args.batch:

@@ -354,7 +354,9 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
 
     seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
-    problem, _, search = build(cfgs[0])  # the search depends on objective + settings only
+    # the search depends on objective + settings only (and on whether every box is thick)
+    thick = all(min(c.size) / 2.0 >= c.sphere_radius for c in cfgs)
+    problem, _, search = build(cfgs[0], thick_box=thick)
     boxes = [Box(size=c.size, position=c.position, rotation=c.rotation()) for c in cfgs]
     # [seeds * k]: seed-major, then the k restarts of a seed (k = 1: jax.random.key(seed))
     seed_keys = jnp.concatenate([restart_keys(s, k) for s in range(seeds)])

@@ -99,6 +99,14 @@ class FitnessParams(NamedTuple):
         palm_clearance: the palm is the plane ``z = 0`` of the hand frame (fingers reach
             towards +z); rule ``palm`` requires every joint and link end at least this high
             (in, default 0) and every fingertip sphere above the plane.
+        thick_box: a promise (Python bool, default False) that every box this fitness sees
+            has all half extents at least every sphere radius, as every preset does.  The
+            sphere-area term then computes only the three faces near each centre (exact under
+            the promise, about 1.6x faster generations on a CPU); a box that breaks it gets a
+            NaN sphere area (so a NaN fitness, which the engine treats as infeasible) instead
+            of a wrong one.  A box known at trace time (bound into the fitness rather than
+            passed as a jit argument) is checked directly and needs no promise.
+            :func:`jaxgrasp.run.build` sets it from the configured box.
     """
 
     sphere_radius: Any = 0.375
@@ -110,6 +118,7 @@ class FitnessParams(NamedTuple):
     contact_gate: bool = True
     contact_depth: Any = 1.0 / 64.0
     palm_clearance: Any = 0.0
+    thick_box: bool = False
 
 
 class TipGeometry(NamedTuple):
@@ -540,7 +549,68 @@ def sphere_area_term(ctx: GraspContext) -> jax.Array:
     ``sum_f sphere_area(box, tip_f, R_f)``, in^2 (one sphere per finger, centred on the
     fingertip centre, radius ``params.sphere_radius``).  Maximise.
     """
-    return jnp.sum(_geom(ctx).face_areas)
+    g = _geom(ctx)
+    parts = getattr(g, "_parts", None)
+    if parts is None:
+        return jnp.sum(g.face_areas)
+    known = thick_box(ctx.box, ctx.params.sphere_radius)
+    promised = _known(ctx.params.thick_box)
+    if not (known or (promised is not None and bool(promised))):
+        return jnp.sum(g.face_areas)
+    area = _near_face_area(ctx.box, parts.p, g.radius)
+    if known:
+        return area
+    # a promise about a box not known at trace time: a broken one gives NaN, not a wrong area
+    return jnp.where(jnp.min(ctx.box.size) / 2.0 >= jnp.max(g.radius), area, jnp.nan)
+
+
+def _known(x):
+    """``x`` as a NumPy array when its value is known at trace time, else ``None``."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    try:
+        return np.asarray(x)
+    except (TypeError, jax.errors.TracerArrayConversionError,
+            jax.errors.ConcretizationTypeError):
+        return None
+
+
+def thick_box(box: Box, radius) -> bool:
+    """True when the box and radii are known at trace time and every half extent is at
+    least every sphere radius (``radius`` in, scalar or ``[F]``).
+
+    Then the face of axis ``a`` on the far side of a sphere centre lies at distance
+    ``|p_a| + h_a >= R`` from it and holds no area, so :func:`sphere_area_term` computes only
+    the three near faces (half of the six-face work, exact).  A box passed to a jitted
+    function as an argument is a tracer: it gets the six-face form unless
+    ``FitnessParams.thick_box`` promises thickness.
+    """
+    size, r = _known(box.size), _known(radius)
+    return (size is not None and r is not None and size.ndim == 1
+            and bool(np.min(size) / 2.0 >= np.max(r)))
+
+
+def _near_face_area(box: Box, p, radius) -> jax.Array:
+    """:func:`sphere_area_term` for a :func:`thick_box`: near faces only, one scalar chain per
+    finger (``p``: box-frame centres, 3-tuple of ``[F]``; ``radius [F]``), in^2.
+
+    The per-finger operands pass an optimization barrier: stored once, as a ``lax.cond``
+    branch would get them, instead of being recomputed inside every consumer fusion
+    (measured 1.04 -> 0.82 ms per paper generation, py3.12 CPU).
+    """
+    size = _known(box.size)
+    h = ([float(v) / 2.0 for v in size] if size is not None
+         else [box.half_extents[a] for a in range(3)])
+    fingers = [([p[a][..., f] for a in range(3)], radius[..., f]) for f in range(p[0].shape[-1])]
+    fingers = jax.lax.optimization_barrier(fingers)
+    total = 0.0
+    for pf, r in fingers:
+        for a in range(3):
+            b, c = (a + 1) % 3, (a + 2) % 3
+            ad = jnp.abs(jnp.abs(pf[a]) - h[a])
+            total = total + _disc_rect((r - ad) * (r + ad), -h[b] - pf[b], h[b] - pf[b],
+                                       -h[c] - pf[c], h[c] - pf[c])
+    return total
 
 
 def _roles(ctx: GraspContext):

@@ -105,8 +105,13 @@ def config_from_args(args) -> RunConfig:
 
 
 # ---------------------------------------------------------------------------------------------
-def build(cfg: RunConfig):
-    """``(problem, box, search)`` for a validated config."""
+def build(cfg: RunConfig, thick_box: bool | None = None):
+    """``(problem, box, search)`` for a validated config.
+
+    ``thick_box``: the :class:`~jaxgrasp.fitness.FitnessParams` promise that every box the
+    search will see has half extents >= the sphere radius (default: whether the config's box
+    has); pass False to search other boxes with the same ``search``.
+    """
     import jax.numpy as jnp
     import optax
 
@@ -117,11 +122,13 @@ def build(cfg: RunConfig):
     from jaxgrasp.problem import GraspProblem
 
     hand = get_hand(cfg.hand)
+    thick = min(cfg.size) / 2.0 >= cfg.sphere_radius if thick_box is None else bool(thick_box)
     try:
         problem = GraspProblem(
             hand=hand,
             params=FitnessParams(sphere_radius=jnp.float32(cfg.sphere_radius),
-                                 max_penetration=jnp.float32(cfg.max_penetration)),
+                                 max_penetration=jnp.float32(cfg.max_penetration),
+                                 thick_box=thick),
             weights=objective_weights(cfg.objective, cfg.weights))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None

@@ -183,6 +183,44 @@ def test_sphere_area_float32_against_quadrature():
     assert np.all(np.abs(got - ref) <= 1e-4 * ref + 2e-5 * radius**2)
 
 
+@pytest.mark.parametrize("size", [(1.0, 1.0, 6.0), (2.0, 1.5, 1.0),   # thick: near faces
+                                  (0.5, 0.6, 2.0), (0.3, 0.3, 0.3)])  # thin: six faces
+def test_sphere_area_term_near_face_form_against_quadrature(size):
+    """The term's near-face form (a box known at trace time to be thick, or the
+    ``thick_box`` promise for a traced one) and its six-face form equal the float64
+    quadrature; a traced box that breaks the promise gets NaN, never a wrong area."""
+    rng = np.random.default_rng(3)
+    rot = random_rotations(1, 11)[0]
+    box = Box(size=size, position=(0.2, -0.1, 3.0), rotation=rot)
+    radius = np.array([0.375, 0.3, 0.45])
+    tips = np.array([0.2, -0.1, 3.0]) + rng.uniform(-1.0, 1.0, (64, 3, 3)) * (
+        np.asarray(size) / 2 + 0.45)
+    ref = np.array([[sphere_area_ref(size, box.position, rot, t[f], radius[f]) for f in range(3)]
+                    for t in tips]).sum(axis=1)
+    assert (ref > 0).mean() > 0.5
+    thick = min(size) / 2 >= radius.max()
+    assert fit.thick_box(box, radius) == thick
+    dirs = jnp.zeros((3, 3))
+
+    def term(tips, box, promise):
+        params = FitnessParams(sphere_radius=jnp.asarray(radius, jnp.float32), thick_box=promise)
+        return fit.sphere_area_term(_ctx(tips, dirs, box, params))
+
+    tips32 = jnp.asarray(tips, jnp.float32)
+    known = jax.jit(jax.vmap(lambda t: term(t, box, False)))(tips32)  # box a constant
+    six = jax.jit(jax.vmap(term, in_axes=(0, None, None)), static_argnums=2)(tips32, box, False)
+    promised = jax.jit(jax.vmap(term, in_axes=(0, None, None)),
+                       static_argnums=2)(tips32, box, True)
+    tol = dict(rtol=1e-4, atol=3e-5)
+    np.testing.assert_allclose(known, ref, **tol)
+    np.testing.assert_allclose(six, ref, **tol)
+    if thick:
+        np.testing.assert_allclose(promised, ref, **tol)
+        np.testing.assert_allclose(known, six, rtol=2e-6, atol=2e-6)
+    else:
+        assert np.all(np.isnan(promised))
+
+
 POSES = [
     (np.zeros(3), np.eye(3)),
     (np.array([0.3, -1.2, 2.0]), random_rotations(1, 7)[0]),
