@@ -28,8 +28,12 @@ Restarts: with ``--restarts K`` (default 1) each grasp of a (case, seed) is the 
 independent searches, the keys :func:`jaxgrasp.run.restart_keys` ``(s, K)`` and the winner
 ranked by the objective's search fitness as the engine ranks (feasible first; ties to the first
 restart, :meth:`~jaxgrasp.evolve.GeneticSearch.best_index`): the grasp
-``python -m jaxgrasp.run ... --seed s --restarts K`` reports. Only the winners are evaluated and
-hold-tested; each grasp record adds ``restart`` (the winner) and ``restart_search_fitness``.
+``python -m jaxgrasp.run ... --seed s --restarts K`` reports. Only the winners are evaluated
+(Q1, force closure); every restart's best grasp is hold-tested, so the table's "pick physics"
+column is the success rate of ``--pick physics`` (the best restart, in the same ranking, whose
+grasp holds; a grasp counts as held when any of its K restarts holds). Each grasp record adds
+``restart`` (the winner), ``restart_search_fitness``, ``restart_physics_success``,
+``pick_physics_restart`` and ``pick_physics_success``.
 
 Batching: ``--batch all`` (default) runs every case, seed and restart of an objective in ONE
 :func:`jaxgrasp.evolve.run_batch` call (boxes batched along axis 0, B = cases x seeds x
@@ -137,18 +141,23 @@ def summarize(grasps: list[dict]) -> dict:
     q1 = [g["q1"] for g in grasps if g["q1"] is not None]
     walls = [g["wall_per_search_s"] for g in grasps if g.get("wall_per_search_s") is not None]
     ok = sum(bool(g["physics_success"]) for g in grasps)
-    return dict(n=n, feasible=share("feasible"), all_touch=share("all_touch"),
-                force_closure=share("force_closure"),
-                mean_q1=float(np.mean(q1)) if q1 else math.nan,
-                median_q1=float(np.median(q1)) if q1 else math.nan,
-                physics_success=share("physics_success"), physics_successes=ok,
-                physics_ci95=wilson(ok, n),
-                median_wall_per_search_s=float(np.median(walls)) if walls else math.nan)
+    out = dict(n=n, feasible=share("feasible"), all_touch=share("all_touch"),
+               force_closure=share("force_closure"),
+               mean_q1=float(np.mean(q1)) if q1 else math.nan,
+               median_q1=float(np.median(q1)) if q1 else math.nan,
+               physics_success=share("physics_success"), physics_successes=ok,
+               physics_ci95=wilson(ok, n),
+               median_wall_per_search_s=float(np.median(walls)) if walls else math.nan)
+    if n and all("pick_physics_success" in g for g in grasps):  # restarts: --pick physics
+        picked = sum(bool(g["pick_physics_success"]) for g in grasps)
+        out.update(pick_physics_success=picked / n, pick_physics_successes=picked,
+                   pick_physics_ci95=wilson(picked, n))
+    return out
 
 
 # --------------------------------------------------------------------------- formatting
 COLUMNS = ("objective", "case", "n", "feasible %", "all-touch %", "force-closure %", "mean Q1",
-           "physics success %", "wall/search s")
+           "physics success %", "pick physics %", "wall/search s")
 
 
 def _pct(x) -> str:
@@ -162,7 +171,7 @@ def _num(x, fmt) -> str:
 def table_row(objective: str, case: str, s: dict) -> list[str]:
     return [objective, case, str(s["n"]), _pct(s["feasible"]), _pct(s["all_touch"]),
             _pct(s["force_closure"]), _num(s["mean_q1"], ".4f"), _pct(s["physics_success"]),
-            _num(s["median_wall_per_search_s"], ".3g")]
+            _pct(s.get("pick_physics_success")), _num(s["median_wall_per_search_s"], ".3g")]
 
 
 def format_table(rows: list[list[str]]) -> str:
@@ -185,6 +194,15 @@ def summary_line(objective: str, s: dict) -> str:
             f"all-touch {_pct(s['all_touch'])} %, force closure {_pct(s['force_closure'])} %, "
             f"mean Q1 {_num(s['mean_q1'], '.4f')}, physics success "
             f"{s['physics_successes']}/{s['n']} = {_pct(s['physics_success'])} % "
+            f"(95 % CI {_pct(lo)}-{_pct(hi)} %)" + _pick_text(s))
+
+
+def _pick_text(s: dict) -> str:
+    if "pick_physics_success" not in s:
+        return ""
+    lo, hi = s["pick_physics_ci95"]
+    return (f"; with --pick physics (the best restart that holds): "
+            f"{s['pick_physics_successes']}/{s['n']} = {_pct(s['pick_physics_success'])} % "
             f"(95 % CI {_pct(lo)}-{_pct(hi)} %)")
 
 
@@ -200,9 +218,14 @@ def target_verdict(pooled: dict[str, dict]) -> tuple[str, dict]:
             f"{'MET' if met else 'NOT MET'} ({_pct(s['physics_success'])} %)")
     if "paper" in pooled and best != "paper":
         text += f"; the paper's plain fitness gets {_pct(pooled['paper']['physics_success'])} %"
+    if "pick_physics_success" in s:
+        picked = s["pick_physics_success"]
+        text += (f"; with --pick physics: {'MET' if picked >= TARGET_SUCCESS else 'NOT MET'} "
+                 f"({_pct(picked)} %)")
     return text, dict(best_objective=best, threshold=TARGET_SUCCESS, met=bool(met),
                       physics_success=s["physics_success"],
-                      paper_physics_success=pooled.get("paper", {}).get("physics_success"))
+                      paper_physics_success=pooled.get("paper", {}).get("physics_success"),
+                      pick_physics_success=s.get("pick_physics_success"))
 
 
 # --------------------------------------------------------------------------- machine info
@@ -337,6 +360,15 @@ def _evaluator(problem):
     return jax.jit(jax.vmap(one))
 
 
+def _pick_physics(fit, feas, phys) -> int:
+    """The restart ``jaxgrasp.run --pick physics`` reports: the best in the engine's ranking
+    (feasible first, then fitness; ties to the lower index) whose grasp holds, else the best."""
+    fit = np.asarray(fit, np.float64)
+    score = np.where(np.asarray(feas, bool) & ~np.isnan(fit), np.nan_to_num(fit), -np.inf)
+    order = [int(i) for i in np.argsort(-score, kind="stable")]
+    return next((i for i in order if phys[i].success), order[0])
+
+
 def _finite(x):
     x = float(x)
     return x if math.isfinite(x) else None
@@ -376,8 +408,8 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
         win = np.asarray(search.best_index(fit, feas))
         rows = np.arange(win.shape[0])
         genomes = np.asarray(res.best_genome).reshape(-1, k, *res.best_genome.shape[1:])
-        return (genomes[rows, win], fit[rows, win], feas[rows, win], fit, win, wall,
-                ct.total, b)
+        return (genomes[rows, win], fit[rows, win], feas[rows, win], fit, feas, genomes, win,
+                wall, ct.total, b)
 
     calls = []
     if settings["batch"] == "all":
@@ -390,11 +422,14 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             calls.append(([i], call([boxes[i]])))
 
     genomes, best_fit, best_feas, restart_fit, winners, call_info = [], [], [], [], [], []
-    for idx, (g, f, feas, rfit, win, wall, comp, b) in calls:
+    restart_feas, restart_genomes = [], []
+    for idx, (g, f, feas, rfit, rfeas, rgen, win, wall, comp, b) in calls:
         genomes.append(g)
         best_fit.append(f)
         best_feas.append(feas)
         restart_fit.append(rfit)
+        restart_feas.append(rfeas)
+        restart_genomes.append(rgen)
         winners.append(win)
         per = max(wall - comp, 0.0) / b
         call_info.append(dict(cases=[cases[i]["name"] for i in idx], batch=b, grasps=b // k,
@@ -405,6 +440,7 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     genomes = np.concatenate(genomes)
     best_fit, best_feas = np.concatenate(best_fit), np.concatenate(best_feas)
     restart_fit, winners = np.concatenate(restart_fit), np.concatenate(winners)
+    restart_feas, restart_genomes = np.concatenate(restart_feas), np.concatenate(restart_genomes)
     per_search = np.concatenate([[ci["wall_per_search_s"]] * ci["grasps"] for ci in call_info])
 
     all_boxes = [b for b in boxes for _ in range(seeds)]
@@ -413,19 +449,26 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     eval_wall = time.perf_counter() - t
     log(f"[{objective}] evaluated {len(genomes)} grasps (Q1, force closure) in {eval_wall:.1f} s")
 
+    # the hold test of every restart's best grasp (k = 1: the grasps themselves), for the
+    # "pick physics" selection of jaxgrasp.run --pick physics
     t = time.perf_counter()
-    phys = validate_many([(problem.hand, b, q) for b, q in zip(all_boxes, genomes)],
-                         processes=settings["processes"])
+    phys_all = validate_many([(problem.hand, b, q) for b, qs in zip(all_boxes, restart_genomes)
+                              for q in qs], processes=settings["processes"])
     phys_wall = time.perf_counter() - t
-    log(f"[{objective}] physics: {len(phys)} hold tests in {phys_wall:.1f} s "
+    log(f"[{objective}] physics: {len(phys_all)} hold tests in {phys_wall:.1f} s "
         f"({settings['processes']} processes)")
+    phys_all = [phys_all[i * k:(i + 1) * k] for i in range(len(genomes))]
+    phys = [p[w] for p, w in zip(phys_all, winners)]
 
     grasps = []
     for i, (q, res) in enumerate(zip(genomes, phys)):
         ci, seed = divmod(i, seeds)
         extra = {} if k == 1 else dict(
             restart=int(winners[i]), restart_search_fitness=[_finite(v) for v in restart_fit[i]],
-            wall_per_grasp_s=float(per_search[i] * k))
+            wall_per_grasp_s=float(per_search[i] * k),
+            restart_physics_success=[bool(r.success) for r in phys_all[i]],
+            pick_physics_restart=_pick_physics(restart_fit[i], restart_feas[i], phys_all[i]),
+            pick_physics_success=any(bool(r.success) for r in phys_all[i]))
         grasps.append(dict(
             objective=objective, case=cases[ci]["name"], seed=int(seed),
             joint_angles=np.asarray(q, float).tolist(),

@@ -22,6 +22,7 @@ TOML layout (every key optional; unknown keys are errors)::
     generations = 5000
     seed = 0
     restarts = 1                   # independent searches; the best one is reported
+    pick = "fitness"               # or "physics": the best restart that holds in MuJoCo
     ...                            # every field of SearchSettings
 """
 
@@ -62,13 +63,19 @@ class SearchSettings:
     bounds: str = "reflect"
     chunk: int = 250  # generations per compiled chunk (progress, checkpoints); no effect on results
     restarts: int = 1  # independent searches (one batched call); the best one is reported
+    # which restart is reported: "fitness" (the engine's best) or "physics" (the best one, in
+    # the engine's ranking, that passes the MuJoCo hold test; needs restarts > 1)
+    pick: str = "fitness"
 
     def to_dict(self) -> dict:
-        """The settings as a dict. ``restarts`` only when > 1, so that a single-search run
-        writes (result.json, run_config.json) exactly what versions without it wrote."""
+        """The settings as a dict. ``restarts`` only when > 1 and ``pick`` only when not
+        "fitness", so that a single-search run writes (result.json, run_config.json) exactly
+        what versions without them wrote."""
         d = dataclasses.asdict(self)
         if d["restarts"] == 1:
             del d["restarts"]
+        if d["pick"] == "fitness":
+            del d["pick"]
         return d
 
 
@@ -235,7 +242,10 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
         bounds=_choice("bounds", s.bounds, ["reflect", "clip"]),
         chunk=_number("chunk", s.chunk, integer=True, low=1),
         restarts=_number("restarts", s.restarts, integer=True, low=1),
+        pick=_choice("pick", s.pick, ["fitness", "physics"]),
     )
+    if search.pick == "physics" and search.restarts == 1:
+        raise ConfigError("pick = physics chooses among restarts: set restarts to 2 or more")
     weights = None
     if cfg.weights is not None:
         weights = {}

@@ -52,6 +52,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="random seed (default 0)")
     p.add_argument("--restarts", type=int, metavar="K",
                    help="independent searches, run together; the best is reported (default 1)")
+    p.add_argument("--pick", choices=None, metavar="fitness|physics",
+                   help="which restart is reported: the best fitness (default) or the best "
+                   "that holds in the MuJoCo hold test (needs --restarts K > 1 and mujoco)")
     p.add_argument("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     p.add_argument("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     p.add_argument("--sphere-radius", type=float, help="virtual-sphere radius, in (default 0.375)")
@@ -100,7 +103,8 @@ def config_from_args(args) -> RunConfig:
                  sphere_radius=args.sphere_radius, max_penetration=args.max_penetration,
                  weights=weights or None,
                  search=dict(population=args.population, generations=args.generations,
-                             seed=args.seed, chunk=args.chunk, restarts=args.restarts))
+                             seed=args.seed, chunk=args.chunk, restarts=args.restarts,
+                             pick=args.pick))
     return resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
 
 
@@ -212,6 +216,31 @@ def best_restart(search, state) -> int:
     """The winning restart of a batched state: the engine's ranking (feasible first, then the
     best fitness so far; ties to the first restart), see ``GeneticSearch.best_index``."""
     return int(search.best_index(state.best_fitness, state.best_feasible))
+
+
+def restart_ranking(search, state) -> list[int]:
+    """The restarts of a batched state, best first, in the engine's ranking (feasible first,
+    then the better best fitness; NaN as infeasible; ties to the lower index)."""
+    import numpy as np
+
+    fit = np.asarray(state.best_fitness, np.float64)
+    ok = np.asarray(state.best_feasible, bool) & ~np.isnan(fit)
+    sign = 1.0 if search.config.maximize else -1.0
+    score = np.where(ok, sign * np.nan_to_num(fit), -np.inf)
+    return [int(i) for i in np.argsort(-score, kind="stable")]
+
+
+def physics_pick(hand, box, search, state, processes: int | None = None):
+    """``(winner, held)``: the hold test (:func:`jaxgrasp.physics.validate_many`, default
+    settings) of every restart's best grasp, ``held [K]`` bool, and the best restart in the
+    engine's ranking that holds (the engine's best when none does)."""
+    from jaxgrasp.physics import validate_many
+
+    order = restart_ranking(search, state)
+    genomes = [search.genome(restart_state(state, i).best_genome) for i in range(len(order))]
+    results = validate_many([(hand, box, q) for q in genomes], processes=processes)
+    held = [bool(r.success) for r in results]
+    return next((i for i in order if held[i]), order[0]), held
 
 
 def restart_state(state, i: int):
@@ -419,6 +448,13 @@ def summary(result: dict) -> str:
         fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
         lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "
                      f"(best fitness per restart: {fits})")
+    if result.get("pick") == "physics":
+        held = " ".join("held" if h else "failed" for h in result["restart_physics_success"])
+        lines.append(f"  pick physics: restart {result['best_restart']} is the best that holds "
+                     f"in the MuJoCo hold test (restarts: {held})"
+                     if any(result["restart_physics_success"]) else
+                     "  pick physics: no restart holds in the MuJoCo hold test; reporting the "
+                     "best fitness")
     lines.append(f"  wall time {result['wall_time_s']:.2f} s (compilation included), "
                  f"{result['evaluations']} evaluations ({eps / 1e6:.2f} M/s)" if eps else "")
     return "\n".join(line for line in lines if line)
@@ -472,12 +508,16 @@ def main(argv=None) -> int:
               f"checkpoint in {where}/. Resume with: python -m jaxgrasp.run --resume {where}",
               file=sys.stderr)
         return 130
-    restarts = None
+    restarts, held = None, None
     if cfg.search.restarts > 1:  # report, plot and write the winning restart
         restarts, w = state, best_restart(search, state)
+        if cfg.search.pick == "physics":
+            w, held = physics_pick(problem.hand, box, search, state)
         state = restart_state(state, w)
         history = restart_history(history, w, cfg.search.restarts)
     result = report(cfg, problem, box, search, state, history, wall, restarts=restarts)
+    if held is not None:
+        result.update(pick="physics", best_restart=w, restart_physics_success=held)
     if args.validate:
         from jaxgrasp.validate import validate_result
 

@@ -1,14 +1,39 @@
-"""Test options: slow checks run only with --runslow; GPU checks only where a GPU is present."""
+"""Test options: slow checks run only with --runslow; GPU checks only where a GPU is present.
+
+The session shares one persistent XLA compilation cache (a temporary directory, unless JAX
+already has one): the CLI tests build a new ``GeneticSearch`` (new ``jax.jit`` functions) per
+run, and with the cache equal programs compile once.
+"""
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+_CACHE_DIR = None
 
 
 def pytest_addoption(parser):
     parser.addoption("--runslow", action="store_true", help="also run tests marked slow")
+
+
+def pytest_configure(config):
+    global _CACHE_DIR
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return
+    _CACHE_DIR = tempfile.mkdtemp(prefix="jaxgrasp-test-xla-cache-")
+    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_DIR:
+        shutil.rmtree(_CACHE_DIR, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):

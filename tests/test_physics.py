@@ -230,3 +230,27 @@ def test_validate_many_pool_matches_serial(hand, box):
     for a, b in zip(pooled, serial, strict=True):
         for k in P.DIRECTIONS:
             assert a.directions[k].displacement == pytest.approx(b.directions[k].displacement)
+
+
+def test_physics_pick_takes_the_best_restart_that_holds(hand, box):
+    """jaxgrasp.run --pick physics: restarts ranked as the engine ranks them (feasible first,
+    then fitness), the first whose grasp holds wins; none holding -> the engine's best."""
+    from typing import NamedTuple
+
+    import jax.numpy as jnp
+
+    from jaxgrasp.evolve import GeneticSearch
+    from jaxgrasp.run import physics_pick, restart_ranking
+
+    class State(NamedTuple):
+        best_fitness: jnp.ndarray
+        best_feasible: jnp.ndarray
+        best_genome: jnp.ndarray
+
+    search = GeneticSearch(None, hand.lower, hand.upper)
+    genomes = jnp.asarray(np.stack([OPEN, pinch(), pinch()]).reshape(3, 9), jnp.float32)
+    state = State(jnp.array([5.0, 3.0, 4.0]), jnp.array([True, True, False]), genomes)
+    assert restart_ranking(search, state) == [0, 1, 2]
+    assert physics_pick(hand, box, search, state, processes=1) == (1, [False, True, True])
+    none = state._replace(best_genome=jnp.stack([genomes[0]] * 3))
+    assert physics_pick(hand, box, search, none, processes=1) == (0, [False] * 3)

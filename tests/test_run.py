@@ -125,6 +125,8 @@ seed = 3
     (["--restarts", "-3"], "restarts must be >= 1, got -3"),
     (["--restarts", "2.5"], "argument --restarts: invalid int value: '2.5'"),
     (["--restarts", "two"], "argument --restarts: invalid int value: 'two'"),
+    (["--pick", "physics"], "pick = physics chooses among restarts: set restarts to 2 or more"),
+    (["--restarts", "2", "--pick", "best"], "pick must be one of fitness, physics; got 'best'"),
 ])
 def test_bad_input_is_one_clear_line(args, message, capsys):
     code, out, err = run_cli(args, capsys)
@@ -323,3 +325,38 @@ def test_restarts_from_toml(tmp_path):
     assert resolve(toml=load_toml(path)).search.restarts == 4
     assert resolve(toml=load_toml(path), flags={"search": {"restarts": 2}}).search.restarts == 2
     assert resolve().search.restarts == 1
+
+
+def test_restarts_from_toml_pick(tmp_path):
+    from jaxgrasp.config import load_toml, resolve
+
+    path = tmp_path / "r.toml"
+    path.write_text('[search]\nrestarts = 3\npick = "physics"\n')
+    assert resolve(toml=load_toml(path)).search.pick == "physics"
+    assert resolve().search.pick == "fitness"
+    assert "pick" not in resolve().search.to_dict()  # run_config.json as before
+
+
+def test_pick_physics_reports_the_best_restart_that_holds(tmp_path, capsys, restarts_run, tiny):
+    """--pick physics hold-tests every restart's best grasp and reports the best one, in the
+    engine's ranking, that holds (the engine's best when none does)."""
+    from jaxgrasp.physics import validate_grasp
+
+    out = tmp_path / "pick"
+    code, text, _ = run_cli([*TINY, "--restarts", str(K), "--pick", "physics", "--out", str(out),
+                             "--no-plots"], capsys)
+    assert code == 0 and "pick physics:" in text
+    r = result_of(out)
+    held = r["restart_physics_success"]
+    assert r["pick"] == "physics" and len(held) == K
+    _, state, _, _ = cli.load_checkpoint(str(restarts_run))  # the same K searches
+    problem, box, search = tiny
+    order = cli.restart_ranking(search, state)
+    assert order[0] == result_of(restarts_run)["best_restart"]
+    for i in range(K):  # the verdicts are those of the hold test of each restart's grasp
+        q = search.genome(cli.restart_state(state, i).best_genome)
+        assert validate_grasp(problem.hand, box, q).success == held[i]
+    expect = next((i for i in order if held[i]), order[0])
+    assert r["best_restart"] == expect
+    winner = cli.restart_state(state, expect)
+    assert r["joint_angles"] == np.asarray(search.genome(winner.best_genome), float).tolist()
