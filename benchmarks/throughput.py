@@ -372,13 +372,13 @@ def case_fitness(args, rec, problem, box, pb):
                     note=f"DEAP's evaluate (loop over {m} genomes)")
 
 
-def _chunk_label(b):
+def _chunk_label(search, b):
     import jax
 
-    from jaxgrasp.evolve import CPU_CHUNK_SIZE
-    if jax.default_backend() == "cpu" and b > CPU_CHUNK_SIZE * len(jax.local_devices()):
-        return f"chunks of {CPU_CHUNK_SIZE}"
-    return "one vmap"
+    from jaxgrasp.evolve import auto_chunk_size
+    per_device = -(-b // len(jax.local_devices()))
+    chunk = auto_chunk_size(search, per_device)
+    return "one vmap" if chunk >= per_device else f"chunks of {chunk}"
 
 
 def case_batch(args, rec, problem, box, search, pb, ga):
@@ -406,7 +406,7 @@ def case_batch(args, rec, problem, box, search, pb, ga):
                       compile_s=compile_s, first_run_s=res["first_s"], wall_s=res["median_s"],
                       times_s=res["times"], evaluations=evals, evals_per_s=eps,
                       extrapolated_5000_generations_s=t5000, peak_rss_bytes=mem.peak,
-                      note=f"run_batch (chunk_size auto: {_chunk_label(b)})"
+                      note=f"run_batch (chunk_size auto: {_chunk_label(search, b)})"
                       + (f"; 5000 gens ~ {t5000:.3g} s" if g != PAPER_GENERATIONS else ""))
         if args.no_numpy or (args.numpy_batch_max is not None and b > args.numpy_batch_max):
             continue

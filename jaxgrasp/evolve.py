@@ -761,6 +761,23 @@ class GeneticSearch:
 
 
 CPU_CHUNK_SIZE = 8  # searches vmapped together on a CPU device (run_batch's default there)
+# population members vmapped together on a GPU/TPU device (run_batch's default there): 128
+# searches of 400 on an H100 ran 3.1x faster than one vmap of 1024 (whose intermediates of
+# 0.8 M evaluations a generation no longer fit the cache), 64 about as fast as 128
+ACCELERATOR_CHUNK_MEMBERS = 51_200
+
+
+def auto_chunk_size(search: GeneticSearch, searches_per_device: int,
+                    backend: str | None = None) -> int:
+    """``run_batch``'s ``chunk_size="auto"``: at most :data:`CPU_CHUNK_SIZE` searches on a CPU,
+    at most ``ACCELERATOR_CHUNK_MEMBERS // population_size`` on a GPU or TPU (at least 1),
+    balanced so that the chunks of a device are equal or nearly (little padding)."""
+    backend = backend or jax.default_backend()
+    target = (CPU_CHUNK_SIZE if backend == "cpu"
+              else max(1, ACCELERATOR_CHUNK_MEMBERS // search.config.population_size))
+    n = max(1, int(searches_per_device))
+    chunks = -(-n // target)
+    return -(-n // chunks)
 
 
 def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
@@ -784,11 +801,13 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
         padded to a multiple of the device count and trimmed afterwards; the results do not
         depend on the number of devices.
       chunk_size: how many searches each device evolves together (vmapped); the chunks of a
-        device run one after another.  ``None``: all of them at once.  ``"auto"`` (default):
-        all at once on GPUs and TPUs (they need the parallel work), :data:`CPU_CHUNK_SIZE`
-        (8) on CPUs, where the population of a few searches stays in cache: at B = 32 on the
-        2-core CPU this was 1.4x faster than one vmap.  Results do not depend on it (up to
-        float32 rounding of the vmapped fitness, which XLA may sum in another order).
+        device run one after another.  ``None``: all of them at once.  ``"auto"`` (default,
+        :func:`auto_chunk_size`): up to :data:`CPU_CHUNK_SIZE` (8) searches on CPUs, where
+        the population of a few searches stays in cache (at B = 32 on the 2-core CPU 1.4x
+        faster than one vmap); up to 51 200 population members (128 searches of 400) on GPUs
+        and TPUs (at B = 1024 on an H100 3.1x faster than one vmap); balanced so that little
+        padding is needed.  Results do not depend on it (up to float32 rounding of the
+        vmapped fitness, which XLA may sum in another order).
 
     Returns a :class:`RunResult` whose every leaf has a leading ``[B]`` axis.
     """
@@ -799,7 +818,7 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
     devices = jax.local_devices() if shard else [None]
     groups = len(devices)
     if chunk_size == "auto":
-        chunk_size = CPU_CHUNK_SIZE if jax.default_backend() == "cpu" else None
+        chunk_size = auto_chunk_size(search, -(-b // groups))
     if chunk_size is not None:
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)) \
                 or chunk_size < 1:

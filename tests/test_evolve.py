@@ -514,3 +514,19 @@ def test_cpu_and_other_platform_variants_agree(monkeypatch):
         runs[branch] = s.run(jax.random.key(2), 40)
     assert_same_run(runs["cpu"], runs["default"])
     assert bool(runs["cpu"].best_feasible)
+
+
+@pytest.mark.parametrize("backend, per_device, expect", [
+    ("cpu", 1, 1), ("cpu", 8, 8), ("cpu", 9, 5), ("cpu", 56, 8), ("cpu", 1024, 8),
+    ("gpu", 100, 100), ("gpu", 176, 88), ("gpu", 1024, 128), ("gpu", 4096, 128),
+    ("gpu", 129, 65),
+])
+def test_auto_chunk_size(backend, per_device, expect):
+    """'auto': <= 8 searches on a CPU, <= 51 200 members (128 searches of 400) on a GPU,
+    balanced chunks (176 = 2 x 88, not 128 + 48 padded to 256)."""
+    from jaxgrasp.evolve import auto_chunk_size
+
+    s = GeneticSearch(lambda g: jnp.sum(g), jnp.zeros(3), jnp.ones(3), population_size=400)
+    got = auto_chunk_size(s, per_device, backend=backend)
+    assert got == expect
+    assert -(-per_device // got) * got - per_device < -(-per_device // got)  # padding < chunks
