@@ -182,11 +182,64 @@ def grasp_matrix(
     return jnp.transpose(maps, (1, 0, 2)).reshape(6, c * k)
 
 
+def smallest_eigenpair(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
+    """Smallest eigenvalue ``[...]`` and a unit eigenvector ``[..., n]`` of symmetric
+    ``a [..., n, n]`` (small static ``n``) by cyclic Jacobi rotations in plain arithmetic.
+
+    No LAPACK call: on XLA:CPU two batched ``eigh`` custom calls that run at the same time
+    each wait for their sub-tasks in the intra-op thread pool, and with 2 threads both wait
+    forever (seen as a 0 % CPU hang of the test suite on the 2-core machine, jax 0.10.2).
+    ``sweeps`` sweeps of ``n (n - 1) / 2`` rotations each; Jacobi converges quadratically, and
+    8 sweeps reach float32 precision for ``n = 6`` (tests compare with float64 LAPACK).
+    """
+    a = jnp.asarray(a)
+    n = a.shape[-1]
+    A = [[a[..., i, j] for j in range(n)] for i in range(n)]
+    one, zero = jnp.ones_like(A[0][0]), jnp.zeros_like(A[0][0])
+    V = [[one if i == j else zero for j in range(n)] for i in range(n)]
+    def sweep(_, AV):
+        A, V = [list(row) for row in AV[0]], [list(row) for row in AV[1]]
+        for p in range(n):
+            for q in range(p + 1, n):
+                apq, d = A[p][q], A[q][q] - A[p][p]
+                # t = tan(phi) of the rotation that zeroes a_pq (the smaller root), written
+                # without dividing by a_pq: t = sign(d) 2 a_pq / (|d| + sqrt(d^2 + 4 a_pq^2))
+                den = jnp.abs(d) + jnp.sqrt(d * d + 4.0 * apq * apq)
+                t = jnp.where(d >= 0, 2.0, -2.0) * apq / jnp.maximum(den, _TINY)
+                c = jax.lax.rsqrt(1.0 + t * t)
+                sn = t * c
+                tau = sn / (1.0 + c)
+                app, aqq = A[p][p] - t * apq, A[q][q] + t * apq
+                for r in range(n):
+                    if r in (p, q):
+                        continue
+                    arp, arq = A[r][p], A[r][q]
+                    A[r][p] = A[p][r] = arp - sn * (arq + tau * arp)
+                    A[r][q] = A[q][r] = arq + sn * (arp - tau * arq)
+                A[p][p], A[q][q], A[p][q], A[q][p] = app, aqq, zero, zero
+                for r in range(n):
+                    vrp, vrq = V[r][p], V[r][q]
+                    V[r][p] = vrp - sn * (vrq + tau * vrp)
+                    V[r][q] = vrq + sn * (vrp - tau * vrq)
+            # stored after every row of rotations: otherwise XLA fuses the whole chain and
+            # recomputes shared producers inside every consumer (compile time explodes)
+            A, V = jax.lax.optimization_barrier((A, V))
+        return A, V
+
+    A, V = jax.lax.fori_loop(0, sweeps, sweep, (A, V))
+    diag = jnp.stack([A[i][i] for i in range(n)], axis=-1)
+    k = jnp.argmin(diag, axis=-1)
+    vecs = jnp.stack([jnp.stack(row, axis=-1) for row in V], axis=-2)  # [..., n, n] columns
+    vec = jnp.take_along_axis(vecs, k[..., None, None], axis=-1)[..., 0]
+    return jnp.min(diag, axis=-1), vec
+
+
 def min_singular_value(G: Array) -> Array:
-    """Smallest singular value of a ``[6, N]`` matrix (``[] float32``), via ``eigvalsh(G G^T)``
-    clamped at 0 (zero when ``rank(G) < 6``; ``N < 6`` is allowed)."""
+    """Smallest singular value of a ``[6, N]`` matrix (``[] float32``), via the smallest
+    eigenvalue of ``G G^T`` (:func:`smallest_eigenpair`) clamped at 0 (zero when
+    ``rank(G) < 6``; ``N < 6`` is allowed)."""
     G = jnp.asarray(G, jnp.float32)
-    lam = jnp.linalg.eigvalsh(G @ G.T)[0]
+    lam = smallest_eigenpair(G @ G.T)[0]
     lam = jnp.maximum(lam, 0.0)
     pos = lam > 0.0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, lam, 1.0)), 0.0)
@@ -352,8 +405,7 @@ def epsilon_quality(
 
     # Candidates from the least left-singular vector of the scaled, masked grasp matrix.
     Gs = grasp_matrix(points, normals, center, model, active=active, scaled=True)
-    _, vecs = jnp.linalg.eigh(Gs @ Gs.T)
-    v0 = vecs[:, 0]
+    _, v0 = smallest_eigenpair(Gs @ Gs.T)
     cand = jnp.concatenate([directions, v0[None], -v0[None]], axis=0)
 
     def h_of(u):  # exact support function, [..., 6] -> [...]

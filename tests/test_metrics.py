@@ -348,3 +348,23 @@ def test_epsilon_gradient_finite():
     g = jax.grad(functools.partial(M.epsilon_quality, center=ORIGIN))(jnp.asarray(P[0]),
                                                                      jnp.asarray(N[0]))
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+@pytest.mark.parametrize("cols", [2, 3, 6, 12])
+def test_smallest_eigenpair_against_float64_lapack(cols):
+    """Jacobi (no LAPACK call) vs numpy's float64 eigh on G G^T, rank-deficient ones too:
+    eigenvalue and residual within 1e-6 of |A|, under jit and vmap as in plain calls."""
+    rng = np.random.default_rng(cols)
+    G = rng.normal(size=(200, 6, cols)) * rng.uniform(0.01, 10.0, size=(200, 6, 1))
+    A = G @ np.swapaxes(G, -1, -2)
+    lam, vec = (np.asarray(x, np.float64) for x in
+                jax.jit(jax.vmap(M.smallest_eigenpair))(jnp.asarray(A, jnp.float32)))
+    ref = np.linalg.eigvalsh(A)[:, 0]
+    scale = np.linalg.norm(A, axis=(-2, -1))
+    assert np.max(np.abs(lam - ref) / scale) < 1e-6
+    resid = np.linalg.norm(A @ vec[..., None] - ref[:, None, None] * vec[..., None],
+                           axis=(-2, -1)) / scale
+    assert resid.max() < 1e-6
+    np.testing.assert_allclose(np.linalg.norm(vec, axis=-1), 1.0, atol=1e-5)
+    plain = M.smallest_eigenpair(jnp.asarray(A[0], jnp.float32))
+    np.testing.assert_allclose(plain[0], lam[0], rtol=1e-6, atol=1e-6 * scale[0])
