@@ -360,12 +360,10 @@ def _evaluator(problem):
     return jax.jit(jax.vmap(one))
 
 
-def _pick_physics(fit, feas, phys) -> int:
+def _pick_physics(search, fit, feas, phys) -> int:
     """The restart ``jaxgrasp.run --pick physics`` reports: the best in the engine's ranking
-    (feasible first, then fitness; ties to the lower index) whose grasp holds, else the best."""
-    fit = np.asarray(fit, np.float64)
-    score = np.where(np.asarray(feas, bool) & ~np.isnan(fit), np.nan_to_num(fit), -np.inf)
-    order = [int(i) for i in np.argsort(-score, kind="stable")]
+    (``GeneticSearch.rank``) whose grasp holds, else the best."""
+    order = [int(i) for i in search.rank(fit, feas)]
     return next((i for i in order if phys[i].success), order[0])
 
 
@@ -467,7 +465,8 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             restart=int(winners[i]), restart_search_fitness=[_finite(v) for v in restart_fit[i]],
             wall_per_grasp_s=float(per_search[i] * k),
             restart_physics_success=[bool(r.success) for r in phys_all[i]],
-            pick_physics_restart=_pick_physics(restart_fit[i], restart_feas[i], phys_all[i]),
+            pick_physics_restart=_pick_physics(search, restart_fit[i], restart_feas[i],
+                                               phys_all[i]),
             pick_physics_success=any(bool(r.success) for r in phys_all[i]))
         grasps.append(dict(
             objective=objective, case=cases[ci]["name"], seed=int(seed),

@@ -716,6 +716,14 @@ class GeneticSearch:
         return jnp.argmax(self._score(jnp.asarray(best_fitness, jnp.float32),
                                       jnp.asarray(best_feasible, bool)), axis=-1)
 
+    def rank(self, best_fitness: Array, best_feasible: Array) -> Array:
+        """Indices of a batch of searches, best first, in :meth:`best_index`'s ranking
+        (``[..., B]`` in, ``[..., B]`` int out; stable, so ties keep the smaller index first:
+        ``rank(...)[..., 0] == best_index(...)``)."""
+        score = self._score(jnp.asarray(best_fitness, jnp.float32),
+                            jnp.asarray(best_feasible, bool))
+        return jnp.argsort(-score, axis=-1, stable=True)
+
     def _batched(self, num_generations: int, axes: tuple, groups: int = 1,
                  chunk: int | None = None) -> Callable:
         """The jitted batched run for :func:`run_batch`, compiled once per setting.

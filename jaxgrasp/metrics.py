@@ -405,7 +405,9 @@ def epsilon_quality(
 
     # Candidates from the least left-singular vector of the scaled, masked grasp matrix.
     Gs = grasp_matrix(points, normals, center, model, active=active, scaled=True)
-    _, v0 = smallest_eigenpair(Gs @ Gs.T)
+    # only a start direction for the minimum over directions (whose value's gradient does not
+    # depend on how the minimiser was found): no gradient through the eigen-solver
+    _, v0 = smallest_eigenpair(jax.lax.stop_gradient(Gs @ Gs.T))
     cand = jnp.concatenate([directions, v0[None], -v0[None]], axis=0)
 
     def h_of(u):  # exact support function, [..., 6] -> [...]

@@ -219,15 +219,10 @@ def best_restart(search, state) -> int:
 
 
 def restart_ranking(search, state) -> list[int]:
-    """The restarts of a batched state, best first, in the engine's ranking (feasible first,
-    then the better best fitness; NaN as infeasible; ties to the lower index)."""
-    import numpy as np
-
-    fit = np.asarray(state.best_fitness, np.float64)
-    ok = np.asarray(state.best_feasible, bool) & ~np.isnan(fit)
-    sign = 1.0 if search.config.maximize else -1.0
-    score = np.where(ok, sign * np.nan_to_num(fit), -np.inf)
-    return [int(i) for i in np.argsort(-score, kind="stable")]
+    """The restarts of a batched state, best first, in the engine's ranking
+    (``GeneticSearch.rank``: feasible first, then the better best fitness; NaN as infeasible;
+    ties to the lower index)."""
+    return [int(i) for i in search.rank(state.best_fitness, state.best_feasible)]
 
 
 def physics_pick(hand, box, search, state, processes: int | None = None):

@@ -432,6 +432,11 @@ def test_best_index_ranks_as_the_engine():
     assert int(low.best_index(fit, feas)) == 0
     np.testing.assert_array_equal(
         s.best_index(np.array([[1.0, 2.0], [4.0, 3.0]]), np.ones((2, 2), bool)), [1, 0])
+    # rank: the whole order, best first, stable; its first entry is best_index
+    np.testing.assert_array_equal(s.rank(fit, feas), [1, 2, 0, 3, 4])
+    np.testing.assert_array_equal(low.rank(fit, feas), [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(
+        s.rank(np.array([[1.0, 2.0], [4.0, 3.0]]), np.ones((2, 2), bool)), [[1, 0], [0, 1]])
 
 
 SHARD_SCRIPT = textwrap.dedent("""
