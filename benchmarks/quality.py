@@ -360,13 +360,6 @@ def _evaluator(problem):
     return jax.jit(jax.vmap(one))
 
 
-def _pick_physics(search, fit, feas, phys) -> int:
-    """The restart ``jaxgrasp.run --pick physics`` reports: the best in the engine's ranking
-    (``GeneticSearch.rank``) whose grasp holds, else the best."""
-    order = [int(i) for i in search.rank(fit, feas)]
-    return next((i for i in order if phys[i].success), order[0])
-
-
 def _finite(x):
     x = float(x)
     return x if math.isfinite(x) else None
@@ -380,7 +373,7 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     from jaxgrasp.evolve import run_batch
     from jaxgrasp.objects import Box, stack_boxes
     from jaxgrasp.physics import validate_many
-    from jaxgrasp.run import build, restart_keys
+    from jaxgrasp.run import build, pick_held, restart_keys
 
     seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
@@ -465,8 +458,8 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             restart=int(winners[i]), restart_search_fitness=[_finite(v) for v in restart_fit[i]],
             wall_per_grasp_s=float(per_search[i] * k),
             restart_physics_success=[bool(r.success) for r in phys_all[i]],
-            pick_physics_restart=_pick_physics(search, restart_fit[i], restart_feas[i],
-                                               phys_all[i]),
+            pick_physics_restart=pick_held(search, restart_fit[i], restart_feas[i],
+                                           [r.success for r in phys_all[i]]),
             pick_physics_success=any(bool(r.success) for r in phys_all[i]))
         grasps.append(dict(
             objective=objective, case=cases[ci]["name"], seed=int(seed),

@@ -1085,11 +1085,8 @@ def _segment_box_gap2_c(a, b, h, eps: float = 1e-12):
 
 def _static_greater(x, y) -> bool:
     """True when ``x`` and ``y`` are known at trace time and ``x > y`` everywhere."""
-    try:
-        return bool(np.all(np.asarray(x) > np.asarray(y)))
-    except (TypeError, jax.errors.TracerArrayConversionError,
-            jax.errors.ConcretizationTypeError):
-        return False
+    x, y = _known(x), _known(y)
+    return x is not None and y is not None and bool(np.all(x > y))
 
 
 def rule_link_penetration(ctx: GraspContext) -> jax.Array:

@@ -231,11 +231,18 @@ def physics_pick(hand, box, search, state, processes: int | None = None):
     engine's ranking that holds (the engine's best when none does)."""
     from jaxgrasp.physics import validate_many
 
-    order = restart_ranking(search, state)
-    genomes = [search.genome(restart_state(state, i).best_genome) for i in range(len(order))]
+    k = int(state.best_fitness.shape[0])
+    genomes = [search.genome(restart_state(state, i).best_genome) for i in range(k)]
     results = validate_many([(hand, box, q) for q in genomes], processes=processes)
     held = [bool(r.success) for r in results]
-    return next((i for i in order if held[i]), order[0]), held
+    return pick_held(search, state.best_fitness, state.best_feasible, held), held
+
+
+def pick_held(search, best_fitness, best_feasible, held) -> int:
+    """The best restart, in the engine's ranking (``GeneticSearch.rank``), whose grasp held
+    (``held [K]`` bool); the engine's best when none did."""
+    order = [int(i) for i in search.rank(best_fitness, best_feasible)]
+    return next((i for i in order if held[i]), order[0])
 
 
 def restart_state(state, i: int):
