@@ -524,18 +524,24 @@ class GeneticSearch:
             feasible = jnp.zeros((n,), bool)
             evaluations = jnp.int32(0)
         else:
-            fitness, feasible = self._evaluate(population, args)
+            # Round 0 evaluates the first draw (keys[0] = k0: every slot is still empty);
+            # round r >= 1 redraws the slots still infeasible. One loop, so the compiled
+            # program holds one copy of the fitness for initialisation instead of two.
+            keys = jnp.stack([k0] + [jax.random.fold_in(k1, i)
+                                     for i in range(self.config.init_rounds)])
 
             def redraw(i, carry):
                 pop, fit, feas = carry
-                fresh = self._sample_uniform(jax.random.fold_in(k1, i), n)
+                fresh = self._sample_uniform(keys[i], n)
                 f2, ok2 = self._evaluate(fresh, args)
-                bad = ~(feas & ~jnp.isnan(fit))
+                bad = (i == 0) | ~(feas & ~jnp.isnan(fit))
                 return (jnp.where(bad[:, None], fresh, pop), jnp.where(bad, f2, fit),
                         jnp.where(bad, ok2, feas))
 
+            fitness = jnp.zeros((n,), jnp.float32)
+            feasible = jnp.zeros((n,), bool)
             population, fitness, feasible = jax.lax.fori_loop(
-                0, self.config.init_rounds, redraw, (population, fitness, feasible))
+                0, 1 + self.config.init_rounds, redraw, (population, fitness, feasible))
             evaluations = jnp.int32(n * (1 + self.config.init_rounds))
         state = EvolutionState(
             population=population, fitness=fitness, feasible=feasible,

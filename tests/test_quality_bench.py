@@ -54,54 +54,45 @@ def test_table_summary_and_verdict():
 
 
 def test_quick_run_json(tmp_path, capsys):
+    """One small end-to-end run (2 restarts, 2 seeds, a preset and a random box): the table,
+    the JSON, and each grasp the best of its restarts, all from ONE batched call."""
     out = tmp_path / "q.json"
-    rc = quality.main(["--quick", "--seeds", "1", "--random-boxes", "1", "--generations", "20",
-                       "--population", "20", "--processes", "1", "--objectives", "paper",
-                       "--presets", "small", "--json", str(out)])
+    rc = quality.main(["--quick", "--restarts", "2", "--seeds", "2", "--random-boxes", "1",
+                       "--generations", "10", "--population", "16", "--processes", "1",
+                       "--objectives", "paper", "--presets", "small", "--json", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
+    assert "restarts 2" in printed.splitlines()[0]
     assert "| paper" in printed and "target (>=" in printed
     doc = json.loads(out.read_text())
     for key in ("machine", "versions", "settings", "started_utc", "finished_utc", "cases",
                 "target", "summary", "grasps", "runs", "table_markdown"):
         assert key in doc
-    assert doc["settings"]["generations"] == 20 and doc["settings"]["population"] == 20
+    assert doc["settings"]["generations"] == 10 and doc["settings"]["population"] == 16
+    assert doc["settings"]["restarts"] == 2
     assert [c["name"] for c in doc["cases"]] == ["small", "random-00"]
     assert doc["machine"]["cpu_count"] and doc["versions"]["jax"]
-    assert len(doc["grasps"]) == 2
+    call = doc["runs"]["paper"]["calls"][0]
+    assert call["batch"] == 8 and call["grasps"] == 4 and call["restarts"] == 2  # ONE call
+    assert call["wall_per_grasp_s"] == pytest.approx(2 * call["wall_per_search_s"])
+    assert len(doc["grasps"]) == 4
+    assert sorted((g["case"], g["seed"]) for g in doc["grasps"]) == [
+        ("random-00", 0), ("random-00", 1), ("small", 0), ("small", 1)]
     for g in doc["grasps"]:
-        assert g["objective"] == "paper" and g["seed"] == 0
+        assert g["objective"] == "paper"
         assert np.array(g["joint_angles"]).shape == (3, 3)
         assert isinstance(g["force_closure"], bool) and isinstance(g["physics_success"], bool)
         assert g["q1"] is None or -3 < g["q1"] < 3
         assert set(g["physics"]["directions"]) and "passed" in next(
             iter(g["physics"]["directions"].values()))
         assert g["physics"]["success"] == g["physics_success"]
-    pooled = doc["summary"]["pooled"]["paper"]
-    assert pooled["n"] == 2 and 0 <= pooled["physics_success"] <= 1
-    assert doc["runs"]["paper"]["calls"][0]["batch"] == 2
-
-
-def test_restarts_each_grasp_is_the_best_of_k(tmp_path, capsys):
-    out = tmp_path / "r.json"
-    rc = quality.main(["--quick", "--restarts", "2", "--seeds", "2", "--random-boxes", "0",
-                       "--generations", "10", "--population", "16", "--processes", "1",
-                       "--objectives", "paper", "--presets", "small", "--json", str(out)])
-    assert rc == 0
-    printed = capsys.readouterr().out
-    assert "restarts 2" in printed.splitlines()[0]
-    doc = json.loads(out.read_text())
-    assert doc["settings"]["restarts"] == 2
-    call = doc["runs"]["paper"]["calls"][0]
-    assert call["batch"] == 4 and call["grasps"] == 2 and call["restarts"] == 2  # ONE call
-    assert call["wall_per_grasp_s"] == pytest.approx(2 * call["wall_per_search_s"])
-    assert [g["seed"] for g in doc["grasps"]] == [0, 1]
-    for g in doc["grasps"]:
         fits = g["restart_search_fitness"]
         assert len(fits) == 2 and g["restart"] in (0, 1)
         assert g["search_fitness"] == fits[g["restart"]]
         if g["search_feasible"]:  # the winner is the better one (ties to the first)
             assert g["restart"] == int(np.argmax([-np.inf if v is None else v for v in fits]))
+    pooled = doc["summary"]["pooled"]["paper"]
+    assert pooled["n"] == 4 and 0 <= pooled["physics_success"] <= 1
 
 
 def test_bad_arguments():
