@@ -2,7 +2,9 @@
 
 The session shares one persistent XLA compilation cache (a temporary directory, unless JAX
 already has one): the CLI tests build a new ``GeneticSearch`` (new ``jax.jit`` functions) per
-run, and with the cache equal programs compile once.
+run, and with the cache equal programs compile once. Under pytest-xdist (``-n``) the
+controller makes the directory and its workers inherit it through ``JAXGRASP_TEST_XLA_CACHE``,
+so a program compiled by one worker is read by the others.
 """
 
 import os
@@ -25,8 +27,11 @@ def pytest_configure(config):
 
     if jax.config.jax_compilation_cache_dir:
         return
-    _CACHE_DIR = tempfile.mkdtemp(prefix="jaxgrasp-test-xla-cache-")
-    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+    directory = os.environ.get("JAXGRASP_TEST_XLA_CACHE")
+    if directory is None:  # the controller (or a run without xdist): make it, remove it after
+        directory = _CACHE_DIR = tempfile.mkdtemp(prefix="jaxgrasp-test-xla-cache-")
+        os.environ["JAXGRASP_TEST_XLA_CACHE"] = directory
+    jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
@@ -34,6 +39,7 @@ def pytest_configure(config):
 def pytest_unconfigure(config):
     if _CACHE_DIR:
         shutil.rmtree(_CACHE_DIR, ignore_errors=True)
+        os.environ.pop("JAXGRASP_TEST_XLA_CACHE", None)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -61,7 +61,7 @@ def test_outputs_are_complete(small_run):
 
 
 def test_summary_is_printed(capsys):
-    code, out, err = run_cli([*SMALL, "--generations", "20", "--no-plots"], capsys)
+    code, out, err = run_cli([*SMALL, "--no-plots"], capsys)  # small_run's programs
     assert code == 0
     assert "fitness" in out and "feasible" in out and "evaluations" in out
     for term in ("sphere_area", "triangle_area", "angle_spread", "contact_planes",
