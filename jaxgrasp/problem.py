@@ -114,6 +114,9 @@ class GraspProblem:
         ``'components'`` (raw value of every term, weighted or not), ``'weights'``,
         ``'rules'`` (per-rule bool, True = satisfied) and ``'kinematics'``
         (:class:`~jaxgrasp.kinematics.Kinematics`).
+
+        Pure and traceable: for more than one call wrap it once, ``jax.jit(problem.evaluate)``
+        (it computes every term, weighted or not; op by op that is about 5 s a call on a CPU).
         """
         ctx = self.context(q, box)
         components = {name: jnp.asarray(fn(ctx)) for name, fn in self._terms.items()}
