@@ -117,6 +117,11 @@ class SearchConfig:
     mutation_scale: Any = 0.1  # fraction of each gene's range; float, pytree or optax schedule
     bounds: str = "reflect"  # "reflect" | "clip"
     init_rounds: int = 10
+    # generations per iteration of the compiled loop (lax.scan's unroll); the same search up
+    # to float32 rounding of the fitness (XLA may fuse an unrolled body differently). 8 cut
+    # the paper run on an H200 from 0.188 to 0.155 s at 3.5x the compile time
+    # (benchmarks/RESULTS.md): worth it only for a search compiled once and called often.
+    unroll: int = 1
 
     def validate(self) -> None:
         def need(ok, msg):
@@ -141,6 +146,8 @@ class SearchConfig:
              f"crossover_groups must be an integer >= 1, got {self.crossover_groups!r}")
         need(isinstance(self.init_rounds, int) and self.init_rounds >= 0,
              f"init_rounds must be an integer >= 0, got {self.init_rounds!r}")
+        need(isinstance(self.unroll, int) and self.unroll >= 1,
+             f"unroll must be an integer >= 1, got {self.unroll!r}")
 
 
 class _Layout(NamedTuple):
@@ -695,7 +702,8 @@ class GeneticSearch:
                                ok.astype(jnp.float32)])
             return state, stats
 
-        state, stats = jax.lax.scan(body, state, (seeds, scales), length=num_generations)
+        state, stats = jax.lax.scan(body, state, (seeds, scales), length=num_generations,
+                                    unroll=self.config.unroll)
         history = History(best=stats[:, 0], mean=stats[:, 1], feasible_fraction=stats[:, 2])
         return RunResult(self._unravel(state.best_genome), state.best_fitness,
                          state.best_feasible, state, history)

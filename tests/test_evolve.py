@@ -313,6 +313,20 @@ def test_chunked_run_equals_single_run(search, tmp_path):
     assert not os.path.exists(str(path) + ".tmp")
 
 
+@pytest.mark.parametrize("unroll", [2, 4])
+def test_unrolled_loop_gives_the_same_run(search, unroll):
+    """``unroll`` only changes how the generation loop is compiled (7 generations: the
+    last iteration is a partial one): the same genomes, the fitness up to float32 rounding
+    (XLA may fuse an unrolled body's arithmetic differently)."""
+    key = jax.random.key(5)
+    unrolled = GeneticSearch(shifted_sphere, LO, HI, population_size=64, unroll=unroll)
+    a, b = search.run(key, 7), unrolled.run(key, 7)
+    for name in ("population", "feasible", "best_genome", "generation", "evaluations"):
+        np.testing.assert_array_equal(getattr(a.state, name), getattr(b.state, name), name)
+    np.testing.assert_allclose(a.state.fitness, b.state.fitness, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a.history.best, b.history.best, rtol=1e-6, atol=1e-6)
+
+
 def test_load_state_rejects_other_files(tmp_path):
     path = tmp_path / "x.npz"
     np.savez(path, a=np.zeros(3))
@@ -328,6 +342,7 @@ def test_load_state_rejects_other_files(tmp_path):
     (dict(mutation="cauchy"), "mutation"),
     (dict(bounds="wrap"), "bounds"),
     (dict(crossover_rate=1.5), "crossover_rate"),
+    (dict(unroll=0), "unroll"),
 ])
 def test_bad_config_is_rejected(bad, match):
     kwargs = dict(population_size=400)
