@@ -42,8 +42,17 @@ def pytest_unconfigure(config):
         os.environ.pop("JAXGRASP_TEST_XLA_CACHE", None)
 
 
+# The longest files (XLA compilation, end-to-end runs), run first: under ``--dist loadfile``
+# the two workers then end together instead of one of them starting test_run.py last.
+LONGEST_FIRST = ("test_run.py", "test_notebooks.py", "test_baselines.py", "test_evolve.py",
+                 "test_fitness.py", "test_metrics.py", "test_problem.py")
+
+
 def pytest_collection_modifyitems(config, items):
     import jax
+
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable
 
     has_gpu = any(d.platform == "gpu" for d in jax.devices())
     skip_slow = pytest.mark.skip(reason="slow: run with --runslow")
