@@ -13,7 +13,9 @@ import argparse
 import csv
 import json
 import os
+import signal
 import sys
+import threading
 import time
 
 from jaxgrasp.config import (
@@ -283,6 +285,30 @@ def load_checkpoint(directory: str):
     return cfg, state, history, wall
 
 
+class _StopOnInterrupt:
+    """The first Ctrl-C (SIGINT) asks the search loop to stop after the chunk in progress (a
+    KeyboardInterrupt raised at an arbitrary point could leave a lock of the runtime held);
+    a second one interrupts at once. Outside the main thread it does nothing."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nstopping after this chunk of generations (Ctrl-C again to stop now)",
+              file=sys.stderr, flush=True)
+
+    def restore(self):
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+
 def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progress=False,
                 checkpoint_dir=None, wall_before=0.0):
     """Run the GA in chunks of ``cfg.search.chunk`` generations (results do not depend on it).
@@ -326,8 +352,9 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
     bar = _Progress(s.generations, progress)
     done = int(np.max(state.generation))
     interrupted = False
+    stop = _StopOnInterrupt()
     try:
-        while done < s.generations:
+        while done < s.generations and not stop.requested:
             n = min(s.chunk, s.generations - done)
             res = advance(state, n)
             jax.block_until_ready(res.state)
@@ -341,6 +368,9 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
             bar.update(done, best(state))
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        stop.restore()
+    interrupted = interrupted or stop.requested
     bar.close()
     return state, history, wall_before + time.perf_counter() - t0, interrupted
 
