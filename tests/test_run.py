@@ -186,7 +186,9 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxgrasp.run", "--population", "20", "--generations",
          "1000000", "--chunk", "10", "--no-plots", "--out", str(out)],
-        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+        stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+        # as from a terminal: a pytest-xdist worker ignores SIGINT, and a child inherits that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 240
     while not (out / "checkpoint.npz").exists() and time.time() < deadline:
         time.sleep(0.5)
