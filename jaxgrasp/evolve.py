@@ -525,8 +525,8 @@ class GeneticSearch:
     def _init(self, key: Array, *args) -> EvolutionState:
         n = self.config.population_size
         k0, k1 = jax.random.split(key)
-        population = self._sample_uniform(k0, n)
         if self.fitness is None:  # ask/tell only: nothing is evaluated yet
+            population = self._sample_uniform(k0, n)
             fitness = jnp.full((n,), -self._sign * jnp.inf, jnp.float32)
             feasible = jnp.zeros((n,), bool)
             evaluations = jnp.int32(0)
@@ -545,6 +545,8 @@ class GeneticSearch:
                 return (jnp.where(bad[:, None], fresh, pop), jnp.where(bad, f2, fit),
                         jnp.where(bad, ok2, feas))
 
+            # round 0 replaces every slot of this placeholder (``bad`` is all true there)
+            population = jnp.zeros((n, self._layout.size), self._lo.dtype)
             fitness = jnp.zeros((n,), jnp.float32)
             feasible = jnp.zeros((n,), bool)
             population, fitness, feasible = jax.lax.fori_loop(
