@@ -352,7 +352,7 @@ def _evaluator(problem):
         ctx = problem.context(q, box)
         points, normals, active, model = metrics.grasp_contacts(ctx)
         q1 = metrics.epsilon_quality(points, normals, box.position, model, mask=active)
-        fc = metrics.force_closure(points, normals, box.position, model, mask=active)
+        fc = metrics.force_closure(points, normals, box.position, model, mask=active, q1=q1)
         return dict(fitness=ev["fitness"], feasible=ev["feasible"], rules=ev["rules"],
                     components=ev["components"], all_touch=fitness.all_spheres_touch(ctx),
                     q1=q1, force_closure=fc, contacts=active)

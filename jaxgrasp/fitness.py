@@ -403,6 +403,7 @@ def tip_geometry(hand: Hand, kin: Kinematics, box: Box, params: FitnessParams) -
         face_areas=_face_areas_local(box.half_extents, local_tips, radius),
     )
     geom._parts = parts
+    geom._shared = {}
     return geom
 
 
@@ -418,6 +419,20 @@ def _geom(ctx: GraspContext) -> TipGeometry:
     if ctx.geom is not None:
         return ctx.geom
     return tip_geometry(ctx.hand, ctx.kin, ctx.box, ctx.params)
+
+
+def _shared(ctx: GraspContext, name: str, fn: Callable[[GraspContext], jax.Array]):
+    """``fn(ctx)``, computed once per context for the terms that share it (the Q1 of
+    ``epsilon``, ``epsilon_fc`` and ``force_closure_bonus``): kept beside the context's
+    tip geometry, which belongs to one genome.  A jitted report of every term then traces
+    and compiles one Q1 instead of three (XLA would merge the copies, but only after
+    compiling them)."""
+    memo = getattr(ctx.geom, "_shared", None)
+    if memo is None:
+        return fn(ctx)
+    if name not in memo:
+        memo[name] = fn(ctx)
+    return memo[name]
 
 
 def _geom_parts(ctx: GraspContext) -> _GeomParts:
@@ -767,18 +782,24 @@ def squeeze_rotation(ctx: GraspContext) -> jax.Array:
     return metrics.squeeze_rotation_from_context(ctx)
 
 
+def epsilon(ctx: GraspContext) -> jax.Array:
+    """Signed Ferrari-Canny Q1 of the fingertip contacts (dimensionless; maximise):
+    :func:`jaxgrasp.metrics.epsilon_from_context`, computed once per context."""
+    return _shared(ctx, "epsilon", metrics.epsilon_from_context)
+
+
 EPSILON_FC_PENALTY = 10.0  # extra slope of ``epsilon_fc`` below Q1 = 0
 
 
 def epsilon_fc(ctx: GraspContext) -> jax.Array:
     """Force-closure-first Q1: ``Q1 + EPSILON_FC_PENALTY * min(Q1, 0)`` (the ``epsilon``
-    term's signed Q1, dimensionless; one Q1 evaluation).
+    term's signed Q1, dimensionless; the Q1 is shared with it).
 
     Equal to ``epsilon`` for a force-closure grasp; below zero 11 times as steep, so that no
     other term can buy a grasp that is not force closure (in the hold test such grasps
     squeeze the object out).  Maximise.
     """
-    q1 = metrics.epsilon_from_context(ctx)
+    q1 = epsilon(ctx)
     return q1 + EPSILON_FC_PENALTY * jnp.minimum(q1, 0.0)
 
 
@@ -801,13 +822,13 @@ FORCE_CLOSURE_MARGIN = 0.05
 def force_closure_bonus(ctx: GraspContext) -> jax.Array:
     """Force-closure step: ``1.0`` when the ``epsilon`` term's Q1 is at least
     ``FORCE_CLOSURE_MARGIN``, else ``0.0`` (float32 scalar, dimensionless; one Q1
-    evaluation, shared with ``epsilon`` under jit).
+    evaluation, shared with the ``epsilon`` term: :func:`_shared`).
 
     Unlike ``epsilon_fc`` it leaves the ordering of grasps on either side of the step alone:
     a positive weight ``w`` lifts every force-closure grasp by ``w`` over every grasp that is
     not.  Maximise.
     """
-    q1 = metrics.epsilon_from_context(ctx)
+    q1 = epsilon(ctx)
     return jnp.where(q1 >= FORCE_CLOSURE_MARGIN, 1.0, 0.0).astype(jnp.float32)
 
 
@@ -819,7 +840,7 @@ TERMS: dict[str, Callable[[GraspContext], jax.Array]] = {
     "raccoon_angle": raccoon_angle,
     # Literature metrics (jaxgrasp.metrics), weight 0 unless asked for: the signed
     # Ferrari-Canny epsilon Q1 and the least singular value of the grasp matrix.
-    "epsilon": metrics.epsilon_from_context,
+    "epsilon": epsilon,
     "grasp_isotropy": metrics.isotropy_from_context,
     # Physics-derived terms (weight 0 unless asked for; see docs/physics.md "Why grasps
     # fail"): contact points inside faces, and the predicted rotation under the squeeze.

@@ -452,11 +452,13 @@ def force_closure(
     mask: Array | None = None,
     tol: float = 1e-3,
     rank_tol: float = 1e-4,
+    q1: Array | None = None,
 ) -> Array:
     """Force closure (``[] bool``): signed Q1 > ``tol`` and the friction-scaled grasp matrix
     has rank 6 (least singular value > ``rank_tol``).  Q1 is an upper bound, so ``tol`` should
-    exceed its error (``docs/metrics.md``)."""
-    q = epsilon_quality(points, normals, center, model, directions, mask)
+    exceed its error (``docs/metrics.md``).  ``q1``: the :func:`epsilon_quality` of these
+    contacts when already computed (``directions`` then unused)."""
+    q = epsilon_quality(points, normals, center, model, directions, mask) if q1 is None else q1
     active = None if mask is None else jnp.asarray(mask, bool)
     G = grasp_matrix(points, normals, center, model, active=active, scaled=True)
     return (q > tol) & (min_singular_value(G) > rank_tol)

@@ -451,10 +451,11 @@ def grasp_quality(problem, q, box) -> dict:
 
     ctx = problem.context(q, box)
     points, normals, active, model = metrics.grasp_contacts(ctx)
+    q1 = metrics.epsilon_quality(points, normals, box.position, model, mask=active)
     return {
-        "epsilon": metrics.epsilon_quality(points, normals, box.position, model, mask=active),
+        "epsilon": q1,
         "force_closure": metrics.force_closure(points, normals, box.position, model,
-                                               mask=active),
+                                               mask=active, q1=q1),
         "grasp_isotropy": metrics.grasp_isotropy_term(points, normals, active, box.position,
                                                       model),
         "fingers_touching": jnp.sum(active),

@@ -653,3 +653,25 @@ def test_link_penetration_exact_matches_signed_search(depth):
     exact, signed = np.asarray(exact), np.asarray(signed)
     assert 0 < exact.sum() < len(exact)
     assert np.mean(exact != signed) < 2e-3
+
+
+def test_terms_share_one_q1_per_context(monkeypatch):
+    """epsilon, epsilon_fc and force_closure_bonus read one Q1 per context (a report of every
+    term traces and compiles it once), and equal the terms computed from it."""
+    from jaxgrasp import metrics
+
+    calls = []
+    real = metrics.epsilon_from_context
+    monkeypatch.setattr(metrics, "epsilon_from_context", lambda ctx: calls.append(1) or real(ctx))
+    box = Box((2.0, 2.0, 2.0))
+    tips = jnp.array([[1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [0.0, -1.2, 0.3]])
+    ctx = _ctx(tips, -tips / jnp.linalg.norm(tips, axis=1, keepdims=True), box)
+    values = {name: fit.TERMS[name](ctx) for name in ("epsilon", "epsilon_fc",
+                                                      "force_closure_bonus")}
+    assert len(calls) == 1
+    q1 = float(real(ctx))
+    assert float(values["epsilon"]) == q1
+    assert float(values["epsilon_fc"]) == pytest.approx(q1 + fit.EPSILON_FC_PENALTY * min(q1, 0))
+    assert float(values["force_closure_bonus"]) == float(q1 >= fit.FORCE_CLOSURE_MARGIN)
+    fit.TERMS["epsilon"](_ctx(tips, tips, box))  # another context: its own Q1
+    assert len(calls) == 2
