@@ -73,7 +73,42 @@ def parser() -> argparse.ArgumentParser:
     bar.add_argument("--progress", action="store_true", default=None,
                      help="show a progress bar (default: when stderr is a terminal)")
     bar.add_argument("--no-progress", dest="progress", action="store_false")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--cache-dir", metavar="DIR",
+                       help="persistent XLA compilation cache (default $JAXGRASP_CACHE_DIR, else "
+                       "~/.cache/jaxgrasp/xla; a repeated run then skips most compilation)")
+    cache.add_argument("--no-cache", action="store_true",
+                       help="compile everything afresh, write no cache")
     return p
+
+
+def default_cache_dir() -> str:
+    """``$JAXGRASP_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxgrasp/xla`` (``~/.cache/...``)."""
+    if os.environ.get("JAXGRASP_CACHE_DIR"):
+        return os.environ["JAXGRASP_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxgrasp", "xla")
+
+
+def use_compilation_cache(directory: str | None) -> str | None:
+    """Point JAX's persistent compilation cache at ``directory`` (``None``: leave it off) unless
+    one is configured already (``JAX_COMPILATION_CACHE_DIR``); returns the directory in use.
+
+    JAX keys each entry by the program, the compiler options and the jax/XLA versions, and
+    caches only programs that took at least a second to compile (the search, the report, the
+    quality metrics: about 2 MB for the default run); a directory that cannot be made leaves
+    the cache off."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current or directory is None:
+        return current or None
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", directory)
+    return directory
 
 
 def _parse_weights(items) -> dict | None:
@@ -528,6 +563,7 @@ def main(argv=None) -> int:
         else:
             cfg, state, history, wall = config_from_args(args), None, None, 0.0
             out = args.out
+        use_compilation_cache(None if args.no_cache else args.cache_dir or default_cache_dir())
         problem, box, search = build(cfg)
     except ConfigError as e:
         print(f"jaxgrasp.run: error: {e}", file=sys.stderr)

@@ -31,6 +31,7 @@ def pytest_configure(config):
     if directory is None:  # the controller (or a run without xdist): make it, remove it after
         directory = _CACHE_DIR = tempfile.mkdtemp(prefix="jaxgrasp-test-xla-cache-")
         os.environ["JAXGRASP_TEST_XLA_CACHE"] = directory
+    os.environ["JAXGRASP_CACHE_DIR"] = directory  # CLI child processes: this cache, not ~/.cache
     jax.config.update("jax_compilation_cache_dir", directory)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
@@ -40,6 +41,7 @@ def pytest_unconfigure(config):
     if _CACHE_DIR:
         shutil.rmtree(_CACHE_DIR, ignore_errors=True)
         os.environ.pop("JAXGRASP_TEST_XLA_CACHE", None)
+        os.environ.pop("JAXGRASP_CACHE_DIR", None)
 
 
 # The longest files (XLA compilation, end-to-end runs), run first: under ``--dist loadfile``

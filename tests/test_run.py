@@ -362,3 +362,29 @@ def test_pick_physics_reports_the_best_restart_that_holds(tmp_path, capsys, rest
     assert r["best_restart"] == expect
     winner = cli.restart_state(state, expect)
     assert r["joint_angles"] == np.asarray(search.genome(winner.best_genome), float).tolist()
+
+
+def test_compilation_cache_settings(tmp_path, monkeypatch):
+    import jax
+
+    assert cli.parser().parse_args(["--no-cache"]).no_cache
+    with pytest.raises(cli.ConfigError):
+        cli.parser().parse_args(["--no-cache", "--cache-dir", "x"])
+    monkeypatch.setenv("JAXGRASP_CACHE_DIR", str(tmp_path / "c"))
+    assert cli.default_cache_dir() == str(tmp_path / "c")
+    monkeypatch.delenv("JAXGRASP_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cli.default_cache_dir() == os.path.join(str(tmp_path), "jaxgrasp", "xla")
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert cli.use_compilation_cache(None) is None  # --no-cache: stays off
+        assert jax.config.jax_compilation_cache_dir is None
+        (tmp_path / "file").write_text("")
+        assert cli.use_compilation_cache(str(tmp_path / "file" / "d")) is None  # cannot be made
+        d = str(tmp_path / "d")
+        assert cli.use_compilation_cache(d) == d and os.path.isdir(d)
+        assert jax.config.jax_compilation_cache_dir == d
+        assert cli.use_compilation_cache(str(tmp_path / "e")) == d  # one configured: kept
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
