@@ -71,6 +71,7 @@ class GraspProblem:
         set_("extra_rules", types.MappingProxyType(dict(self.extra_rules or {})))
         set_("_terms", types.MappingProxyType(terms))
         set_("_active", types.MappingProxyType({k: v for k, v in weights.items() if v != 0.0}))
+        set_("_report", jax.jit(self._report_impl))
 
     @property
     def lower(self) -> jax.Array:
@@ -115,9 +116,16 @@ class GraspProblem:
         ``'rules'`` (per-rule bool, True = satisfied) and ``'kinematics'``
         (:class:`~jaxgrasp.kinematics.Kinematics`).
 
-        Pure and traceable: for more than one call wrap it once, ``jax.jit(problem.evaluate)``
-        (it computes every term, weighted or not; op by op that is about 5 s a call on a CPU).
+        Compiled on the first call for each shape of ``q`` (it computes every term, weighted
+        or not: on the 2-core CPU with Python 3.11 about 8 s to compile, then milliseconds a
+        call, against 14 s a call op by op); traceable inside ``jit``/``vmap``; under
+        ``jax.disable_jit()`` it runs op by op.
         """
+        report = self._report(q, box)
+        report["weights"] = dict(self.weights)
+        return report
+
+    def _report_impl(self, q: jax.Array, box: Box) -> dict:
         ctx = self.context(q, box)
         components = {name: jnp.asarray(fn(ctx)) for name, fn in self._terms.items()}
         total = jnp.zeros((), dtype=ctx.kin.fingertips.dtype)
@@ -128,7 +136,6 @@ class GraspProblem:
             "fitness": total,
             "feasible": feasible,
             "components": components,
-            "weights": dict(self.weights),
             "rules": reasons,
             "kinematics": ctx.kin,
         }

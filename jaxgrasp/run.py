@@ -426,7 +426,7 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
     import jaxgrasp
 
     q = search.genome(state.best_genome)
-    ev = jax.jit(problem.evaluate)(q, box)
+    ev = problem.evaluate(q, box)
     quality = jax.jit(grasp_quality, static_argnums=0)(problem, q, box)
     kin = ev["kinematics"]
     comps = {k: float(v) for k, v in ev["components"].items()}

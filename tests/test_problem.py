@@ -95,6 +95,31 @@ def test_plain_jit_vmap_agree():
     assert bool(feasible)
 
 
+def test_evaluate_is_compiled_once_and_equals_op_by_op():
+    # a small problem keeps the op-by-op call cheap
+    p = GraspProblem(weights={"triangle_area": 1.0, "angle_spread": -1.0},
+                     extra_terms=None, rules=("finger_order", "thumb_opposition"))
+    p = p.replace(extra_terms={"tip_z": lambda ctx: jnp.mean(ctx.kin.fingertips[:, 2])})
+    a = p.evaluate(POP[3], BOX)
+    b = p.evaluate(POP[4], Box((1.0, 1.0, 1.0), (0.5, 0.0, 3.0)))  # same shapes: no recompile
+    assert p._report._cache_size() == 1
+    with jax.disable_jit():
+        plain = p.evaluate(POP[3], BOX)
+    assert a["weights"] == plain["weights"] == {"triangle_area": 1.0, "angle_spread": -1.0,
+                                                  "tip_z": 1.0}
+    for k in ("fitness", "feasible"):
+        np.testing.assert_allclose(a[k], plain[k], rtol=1e-5, atol=1e-6)
+    assert a["components"].keys() == plain["components"].keys()
+    # the geometric terms (the solver-based metrics of this random, rank-deficient grasp are
+    # ill-conditioned in float32; their jit/plain agreement is tested in test_metrics.py)
+    for k in ("triangle_area", "angle_spread", "tip_z", "sphere_area", "contact_planes",
+              "raccoon_angle", "face_margin"):
+        np.testing.assert_allclose(a["components"][k], plain["components"][k], rtol=1e-5,
+                                   atol=1e-6)
+    assert a["rules"].keys() == plain["rules"].keys()
+    assert float(b["fitness"]) != float(a["fitness"])
+
+
 def test_vmap_over_boxes():
     boxes = stack_boxes([BOX, Box((1.0, 1.0, 1.0), (0.5, 0.0, 3.0)), Box((3.0, 0.5, 0.5))])
     values, feasible = jax.jit(jax.vmap(PROBLEM.fitness, in_axes=(None, 0)))(POP[0], boxes)
