@@ -96,8 +96,8 @@ def use_compilation_cache(directory: str | None) -> str | None:
 
     JAX keys each entry by the program, the compiler options and the jax/XLA versions, and
     caches only programs that took at least a second to compile (the search, the report, the
-    quality metrics: about 2 MB for the default run); a directory that cannot be made leaves
-    the cache off."""
+    quality metrics: about 2 MB for the default run; nothing is deleted: JAX's size cap needs
+    the ``filelock`` package); a directory that cannot be made leaves the cache off."""
     import jax
 
     current = jax.config.jax_compilation_cache_dir

@@ -498,6 +498,25 @@ def test_refill_sources_copy_feasible_in_turn():
     assert int(count) == 0
 
 
+@pytest.mark.parametrize("n", [1, 7, 400, 797])
+def test_refill_sources_forms_agree(monkeypatch, n):
+    """The CPU form, the GPU form and the matrix-product candidate of benchmarks.gpu_variants
+    give the same sources, also with no and with every slot feasible."""
+    from benchmarks.gpu_variants import refill_sources_matmul
+
+    rng = np.random.default_rng(n)
+    ok = jnp.asarray(rng.random((5, n)) < np.array([0.0, 0.1, 0.5, 0.9, 1.0])[:, None])
+    out = {}
+    for branch in ("cpu", "default"):
+        monkeypatch.setattr(evolve, "_FORCE_BRANCH", branch)
+        out[branch] = jax.jit(jax.vmap(evolve._refill_sources))(ok)
+    out["matmul"] = jax.jit(jax.vmap(refill_sources_matmul))(ok)
+    for name in ("default", "matmul"):
+        np.testing.assert_array_equal(out[name][0], out["cpu"][0])
+        np.testing.assert_array_equal(out[name][1], out["cpu"][1])
+    np.testing.assert_array_equal(out["cpu"][1], np.asarray(ok).sum(axis=1))
+
+
 @pytest.mark.parametrize("k", [1, 2, 3, 5, 12])
 def test_top_indices_best_first_ties_to_smaller_index(k):
     rng = np.random.default_rng(k)

@@ -1,0 +1,287 @@
+"""Engine and fitness variants side by side on one device, and where a generation's time goes.
+
+    python -m benchmarks.gpu_variants --variants base unred refill-matmul [--json out.json]
+    python -m benchmarks.gpu_variants --profile [--batch 128] [--json prof.json]
+
+Made for the GPU (one call of the device tool measures everything); it runs anywhere.
+
+Variants: each runs in its own Python process, because it patches jaxgrasp before the first
+trace. Each times the paper run (default config: 400 x 5000, best of 3 after a compile run)
+and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generations (best of
+2 after a compile run), and prints one table row and JSON:
+
+* ``base``: the code as it is.
+* ``unroll=N``: ``SearchConfig.unroll = N`` (generations per iteration of the compiled loop).
+* ``cmdbuf``: XLA command buffers (CUDA graphs) for while loops and conditionals.
+* ``unred``: every ``jnp.sum/all/any/max/min`` of at most 64 elements per genome in the fitness
+  and kinematics written as a chain of elementwise operations (no reduction kernels).
+* ``refill-matmul``: the compaction of infeasible slots (``evolve._refill_sources``) on the
+  GPU as a 0/1 matrix product (the prefix count) and a binary search, instead of two
+  ``[N, N]`` comparison-sums (:func:`refill_sources_matmul`, equal to the engine's forms:
+  ``tests/test_evolve.py``).
+
+``--profile``: one process, the default code: the device kernels of 200 generations of the
+paper run and of 50 generations of one vmapped batch, from a ``jax.profiler`` trace (perfetto
+JSON, kernel times from CUPTI), as calls and microseconds per generation, largest first. On a
+CPU the trace holds no device kernels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "refill-matmul")
+CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+
+
+def refill_sources_matmul(ok):
+    """``evolve._refill_sources`` by a prefix count as a product with an upper-triangular 0/1
+    matrix (bfloat16 0/1 with float32 sums: exact for ``N <= 2**24``) and a binary search per
+    slot for its source: ``(src [N] int32, count [] int32)``, equal to the engine's forms."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    upper = jnp.asarray(np.triu(np.ones((n, n), np.float32)), jnp.bfloat16)
+    c = jnp.dot(ok.astype(jnp.bfloat16), upper, preferred_element_type=jnp.float32)
+    c = c.astype(jnp.int32)  # c[i] = number of ok slots in [0, i]
+    count = c[-1]
+    r = (i - c) % jnp.maximum(count, 1)  # a slot that is not ok: its rank among those, mod count
+    src = jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32)
+    return jnp.where(ok | (count == 0), i, src), count
+
+
+class _UnrolledReductions:
+    """``jax.numpy`` whose small reductions (<= 64 elements per genome) are elementwise chains."""
+
+    def __init__(self, jnp):
+        self._jnp = jnp
+
+    def __getattr__(self, name):
+        return getattr(self._jnp, name)
+
+    def _reduce(self, op, name, x, axis=None, keepdims=False, **kw):
+        jnp = self._jnp
+        x = jnp.asarray(x)
+        if kw or x.ndim == 0 or x.size > 64 or not (axis is None or isinstance(axis, int)):
+            return getattr(jnp, name)(x, axis=axis, keepdims=keepdims, **kw)
+        if name in ("all", "any"):
+            x = x.astype(bool)
+        ax = 0 if axis is None else axis % x.ndim
+        y = jnp.moveaxis(x.reshape(-1) if axis is None else x, ax, 0)
+        acc = y[0]
+        for k in range(1, y.shape[0]):
+            acc = op(acc, y[k])
+        if keepdims:
+            acc = jnp.reshape(acc, (1,) * x.ndim) if axis is None else jnp.expand_dims(acc, ax)
+        return acc
+
+    def sum(self, x, axis=None, **kw):
+        return self._reduce(self._jnp.add, "sum", x, axis, **kw)
+
+    def all(self, x, axis=None, **kw):
+        return self._reduce(self._jnp.logical_and, "all", x, axis, **kw)
+
+    def any(self, x, axis=None, **kw):
+        return self._reduce(self._jnp.logical_or, "any", x, axis, **kw)
+
+    def max(self, x, axis=None, **kw):
+        return self._reduce(self._jnp.maximum, "max", x, axis, **kw)
+
+    def min(self, x, axis=None, **kw):
+        return self._reduce(self._jnp.minimum, "min", x, axis, **kw)
+
+
+def _apply(variant: str) -> int:
+    """Patch jaxgrasp for ``variant`` (before anything is traced); returns the scan unroll."""
+    import jax.numpy as jnp
+
+    from jaxgrasp import evolve, fitness, kinematics
+
+    if variant.startswith("unroll="):
+        return int(variant.split("=", 1)[1])
+    if variant == "unred":
+        fitness.jnp = kinematics.jnp = _UnrolledReductions(jnp)
+    elif variant == "refill-matmul":
+        evolve._refill_sources = refill_sources_matmul
+    elif variant not in ("base", "cmdbuf"):
+        raise SystemExit(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+    return 1
+
+
+def _child(variant: str, generations: int, batch: int, batch_generations: int) -> dict:
+    unroll = _apply(variant)
+    import dataclasses
+
+    import jax
+
+    from jaxgrasp import evolve
+    from jaxgrasp.config import resolve
+    from jaxgrasp.run import build
+
+    _, box, search = build(resolve())
+    if unroll > 1:
+        search = evolve.GeneticSearch(search.fitness, search.lower, search.upper,
+                                      **{**dataclasses.asdict(search.config), "unroll": unroll})
+    t0 = time.perf_counter()
+    jax.block_until_ready(search.run(jax.random.key(1), generations, box).best_fitness)
+    compile_s = time.perf_counter() - t0
+    times = []
+    for k in range(3):
+        t0 = time.perf_counter()
+        r = search.run(jax.random.key(2 + k), generations, box)
+        jax.block_until_ready(r.best_fitness)
+        times.append(time.perf_counter() - t0)
+    row = dict(variant=variant, device=str(jax.devices()[0].device_kind), jax=jax.__version__,
+               paper_compile_s=compile_s, paper_s=min(times),
+               paper_us_per_gen=min(times) / max(generations, 1) * 1e6,
+               paper_best=float(r.best_fitness))
+    if batch:
+        def run(seed):
+            keys = jax.random.split(jax.random.key(seed), batch)
+            out = evolve.run_batch(search, keys, box, in_axes=None, chunk_size=None,
+                                   num_generations=batch_generations)
+            return jax.block_until_ready(out.best_fitness)
+
+        t0 = time.perf_counter()
+        run(3)
+        batch_compile = time.perf_counter() - t0
+        times = []
+        for k in range(2):
+            t0 = time.perf_counter()
+            run(9 + k)
+            times.append(time.perf_counter() - t0)
+        evals = batch * search.num_offspring * batch_generations
+        row.update(batch=batch, batch_generations=batch_generations,
+                   batch_compile_s=batch_compile, batch_s=min(times),
+                   batch_us_per_gen=min(times) / batch_generations * 1e6,
+                   batch_evals_per_s=evals / min(times))
+    return row
+
+
+def kernel_table(trace_dir: str, generations: int) -> dict:
+    """Device kernels of the perfetto trace under ``trace_dir``: calls and us per generation."""
+    files = glob.glob(os.path.join(trace_dir, "**", "*perfetto_trace.json.gz"), recursive=True)
+    if not files:
+        return {"error": "no perfetto trace written"}
+    with gzip.open(files[0]) as f:
+        events = json.load(f)
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device = {pid for pid, name in names.items() if "gpu" in name.lower()
+              or "device" in name.lower()}
+    agg = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if e.get("ph") == "X" and e.get("pid") in device:
+            a = agg[e["name"]]
+            a[0] += 1
+            a[1] += float(e.get("dur", 0.0))
+    rows = sorted(([n, c / generations, t / generations] for n, (c, t) in agg.items()),
+                  key=lambda r: -r[2])
+    return {"kernels_per_gen": sum(r[1] for r in rows),
+            "device_us_per_gen": sum(r[2] for r in rows),
+            "rows": [dict(kernel=n, calls_per_gen=c, us_per_gen=t) for n, c, t in rows]}
+
+
+def profile(batch: int) -> dict:
+    import jax
+
+    from jaxgrasp import evolve
+    from jaxgrasp.config import resolve
+    from jaxgrasp.run import build
+
+    _, box, search = build(resolve())
+    cases = {"paper": (200, lambda g: search.run(jax.random.key(1), g, box).best_fitness)}
+    if batch:
+        keys = jax.random.split(jax.random.key(3), batch)
+        cases[f"batch{batch}"] = (50, lambda g: evolve.run_batch(
+            search, keys, box, in_axes=None, num_generations=g, chunk_size=None).best_fitness)
+    out = {}
+    for name, (g, fn) in cases.items():
+        jax.block_until_ready(fn(g))  # compile
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(g))
+        wall = time.perf_counter() - t0
+        with tempfile.TemporaryDirectory() as d:
+            with jax.profiler.trace(d, create_perfetto_trace=True):
+                jax.block_until_ready(fn(g))
+            table = kernel_table(d, g)
+        out[name] = dict(generations=g, wall_us_per_gen=wall / g * 1e6, **table)
+        print(f"{name}: {g} generations, wall {wall / g * 1e6:.1f} us/gen, "
+              f"{table.get('kernels_per_gen', 0):.1f} kernels and "
+              f"{table.get('device_us_per_gen', 0):.1f} us of device time per generation")
+        for r in table.get("rows", [])[:30]:
+            print(f"  {r['calls_per_gen']:6.2f}/gen {r['us_per_gen']:9.2f} us/gen  "
+                  f"{r['kernel'][:90]}")
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu_variants",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--variants", nargs="+", default=["base"],
+                   help=f"from: {', '.join(VARIANTS)} (default base)")
+    p.add_argument("--profile", action="store_true", help="per-kernel profile instead")
+    p.add_argument("--generations", type=int, default=5000)
+    p.add_argument("--batch", type=int, default=128, help="searches in the batch case (0: none)")
+    p.add_argument("--batch-generations", type=int, default=500)
+    p.add_argument("--timeout", type=float, default=300.0, help="seconds per variant process")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        print(json.dumps(_child(args.child, args.generations, args.batch,
+                                args.batch_generations)))
+        return {}
+    if args.profile:
+        result = {"profile": profile(args.batch)}
+    else:
+        rows = []
+        for variant in args.variants:
+            env = dict(os.environ)
+            if variant == "cmdbuf":
+                env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + CMDBUF_FLAGS).strip()
+            cmd = [sys.executable, "-m", "benchmarks.gpu_variants", "--child", variant,
+                   "--generations", str(args.generations), "--batch", str(args.batch),
+                   "--batch-generations", str(args.batch_generations)]
+            try:
+                done = subprocess.run(cmd, env=env, capture_output=True, text=True,
+                                      timeout=args.timeout)
+                lines = [s for s in done.stdout.splitlines() if s.startswith("{")]
+                row = json.loads(lines[-1]) if lines else {
+                    "variant": variant, "error": done.stderr.strip().splitlines()[-1:]}
+            except subprocess.TimeoutExpired:
+                row = {"variant": variant, "error": f"over {args.timeout:.0f} s"}
+            rows.append(row)
+            if "error" in row:
+                print(f"{variant:16s} failed: {row['error']}", flush=True)
+            else:
+                print(f"{variant:16s} paper {row['paper_s']:.3f} s "
+                      f"({row['paper_us_per_gen']:.1f} us/gen, compile "
+                      f"{row['paper_compile_s']:.1f} s, best {row['paper_best']:.4f})"
+                      + (f"; batch {row['batch']}: {row['batch_us_per_gen']:.1f} us/gen, "
+                         f"{row['batch_evals_per_s']:.3g} evals/s" if "batch_s" in row
+                         else ""), flush=True)
+        result = {"variants": rows}
+    from benchmarks.common import machine_info, package_versions
+
+    result.update(machine=machine_info(), versions=package_versions())
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()
