@@ -9,6 +9,7 @@ import pytest
 
 from benchmarks import numpy_baseline as nb
 from benchmarks import throughput
+from jaxgrasp import fitness as fit
 from jaxgrasp.config import resolve
 from jaxgrasp.run import build
 
@@ -21,9 +22,19 @@ def setup():
 
 @pytest.fixture(scope="module")
 def jax_fitness(setup):
+    """jaxgrasp's report of the paper's terms and every rule (the NumPy baseline's scope;
+    ``problem.evaluate`` would also compile the weight-0 metrics)."""
     problem, box, _ = setup
-    f = jax.jit(jax.vmap(problem.evaluate, in_axes=(0, None)))
-    return lambda q: f(jnp.asarray(q, jnp.float32), box)
+
+    def report(q):
+        ctx = problem.context(q, box)
+        components = {name: fit.TERMS[name](ctx) for name in problem.weights}
+        feasible, rules = fit.feasibility(ctx, problem.rules)
+        return dict(fitness=problem.fitness(q, box)[0], feasible=feasible,
+                    components=components, rules=rules)
+
+    f = jax.jit(jax.vmap(report))
+    return lambda q: f(jnp.asarray(q, jnp.float32))
 
 
 def _random_genomes(problem, n, seed=0):
