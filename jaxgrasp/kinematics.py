@@ -184,8 +184,7 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
     ok = n2 > 1e-30
     inv = 1.0 / jnp.sqrt(jnp.where(ok, n2, 1.0))
     dirs = tuple(jnp.where(ok, v * inv, 0.0) for v in d)
-    m = lambda v: tuple(x / one if not _is_const(x) else x for x in v)
-    return _Parts([m(p) for p in joints], m(tip), m(dirs), rotations)
+    return _Parts(joints, tip, dirs, rotations)
 
 
 def _stack3(v, f, dtype):
