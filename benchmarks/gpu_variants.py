@@ -15,6 +15,9 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
 * ``cmdbuf``: XLA command buffers (CUDA graphs) for while loops and conditionals.
 * ``unred``: every ``jnp.sum/all/any/max/min`` of at most 64 elements per genome in the fitness
   and kinematics written as a chain of elementwise operations (no reduction kernels).
+* ``nostore``: ``kinematics.store_once`` as the identity: the joint sines and cosines and the
+  box-frame fingertip centres and directions are recomputed inside the kernels that read
+  them instead of stored first (4 kernels of a generation on an H100, 14 % of its time).
 * ``refill-matmul``: the compaction of infeasible slots (``evolve._refill_sources``) on the
   GPU as a 0/1 matrix product (the prefix count) and a binary search, instead of two
   ``[N, N]`` comparison-sums (:func:`refill_sources_matmul`, equal to the engine's forms:
@@ -39,7 +42,7 @@ import sys
 import tempfile
 import time
 
-VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "refill-matmul")
+VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "refill-matmul")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 
 
@@ -112,6 +115,8 @@ def _apply(variant: str) -> int:
         return int(variant.split("=", 1)[1])
     if variant == "unred":
         fitness.jnp = kinematics.jnp = _UnrolledReductions(jnp)
+    elif variant == "nostore":
+        kinematics.store_once = lambda values, ref: tuple(values)
     elif variant == "refill-matmul":
         evolve._refill_sources = refill_sources_matmul
     elif variant not in ("base", "cmdbuf"):

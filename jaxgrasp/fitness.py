@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp import metrics
+from jaxgrasp import kinematics, metrics
 from jaxgrasp.hands import Hand
 from jaxgrasp.kinematics import (
     Kinematics,
@@ -372,11 +372,9 @@ def _tip_parts(hand: Hand, kin: Kinematics, box: Box, params: FitnessParams):
     tips = kp.tips if kp is not None else _comps(kin.fingertips)
     dirs = kp.dirs if kp is not None else _comps(kin.distal_directions)
     h = _comps(box.half_extents)
-    # ``/ one`` (exactly 1, unknown to XLA): store the centres once instead of letting XLA
-    # re-run their producers inside every consumer fusion (see kinematics._fk_parts)
-    one = 1.0 + 0.0 * jnp.minimum(jnp.abs(box.size[0]), 1.0)
-    p = tuple(x / one for x in _local_c(box, tips))
-    u = tuple(x / one for x in _local_c(box, dirs, translate=False))
+    # the centres and directions stored once, not re-run inside every consumer fusion
+    p = kinematics.store_once(_local_c(box, tips), box.size[0])
+    u = kinematics.store_once(_local_c(box, dirs, translate=False), box.size[0])
     radius = jnp.broadcast_to(jnp.asarray(params.sphere_radius, dtype=p[0].dtype),
                               p[0].shape)
     d = tuple(jnp.abs(p[i]) - h[i] for i in range(3))

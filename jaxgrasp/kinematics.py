@@ -144,11 +144,7 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
         return tuple(split(x, (3,)))
 
     axes = _concrete(hand.joint_axes)
-    # ``x / one`` (``one`` = 1 exactly, unknown to the compiler) makes XLA compute a value
-    # once and store it: it duplicates cheap elementwise producers (sin/cos included) into
-    # every consumer fusion, but not a division
-    one = 1.0 + 0.0 * jnp.minimum(jnp.abs(q[0, 0]), 1.0)
-    sin, cos = jnp.sin(q) / one, jnp.cos(q) / one
+    sin, cos = store_once((jnp.sin(q), jnp.cos(q)), q[0, 0])
     r = split(hand.base_rotations, (3, 3))
     r = [r[0:3], r[3:6], r[6:9]]
     p = vec(hand.base_positions)
@@ -185,6 +181,18 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
     inv = 1.0 / jnp.sqrt(jnp.where(ok, n2, 1.0))
     dirs = tuple(jnp.where(ok, v * inv, 0.0) for v in d)
     return _Parts(joints, tip, dirs, rotations)
+
+
+def store_once(values, ref):
+    """``values`` (a sequence of arrays), each computed once and stored, as a tuple.
+
+    Divides by a 1 that XLA cannot see (``1 + 0 * min(|ref|, 1)``, ``ref`` any scalar of the
+    computation): XLA duplicates cheap elementwise producers (sin and cos included) into every
+    consumer fusion, but not a division. On the CPU that recomputation cost more than the
+    store (session 4, benchmarks/RESULTS.md); on a GPU each store is a kernel of its own.
+    """
+    one = 1.0 + 0.0 * jnp.minimum(jnp.abs(ref), 1.0)
+    return tuple(v / one for v in values)
 
 
 def _stack3(v, f, dtype):
