@@ -98,8 +98,8 @@ def test_plain_jit_vmap_agree():
 def test_evaluate_is_compiled_once_and_equals_op_by_op():
     # a small problem keeps the op-by-op call cheap
     p = GraspProblem(weights={"triangle_area": 1.0, "angle_spread": -1.0},
-                     extra_terms=None, rules=("finger_order", "thumb_opposition"))
-    p = p.replace(extra_terms={"tip_z": lambda ctx: jnp.mean(ctx.kin.fingertips[:, 2])})
+                     extra_terms={"tip_z": lambda ctx: jnp.mean(ctx.kin.fingertips[:, 2])},
+                     rules=("finger_order", "thumb_opposition"))
     a = p.evaluate(POP[3], BOX)
     b = p.evaluate(POP[4], Box((1.0, 1.0, 1.0), (0.5, 0.0, 3.0)))  # same shapes: no recompile
     assert p._report._cache_size() == 1
