@@ -8,7 +8,7 @@ Made for the GPU (one call of the device tool measures everything); it runs anyw
 Variants: each runs in its own Python process, because it patches jaxgrasp before the first
 trace. Each times the paper run (default config: 400 x 5000, best of 3 after a compile run)
 and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generations (best of
-2 after a compile run), and prints one table row and JSON:
+2 after a compile run; ``benchmarks.common.time_repeats``), and prints one table row and JSON:
 
 * ``base``: the code as it is.
 * ``unroll=N``: ``SearchConfig.unroll = N`` (generations per iteration of the compiled loop).
@@ -130,6 +130,7 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int) -
 
     import jax
 
+    from benchmarks.common import time_repeats
     from jaxgrasp import evolve
     from jaxgrasp.config import resolve
     from jaxgrasp.run import build
@@ -138,39 +139,24 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int) -
     if unroll > 1:
         search = evolve.GeneticSearch(search.fitness, search.lower, search.upper,
                                       **{**dataclasses.asdict(search.config), "unroll": unroll})
-    t0 = time.perf_counter()
-    jax.block_until_ready(search.run(jax.random.key(1), generations, box).best_fitness)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for k in range(3):
-        t0 = time.perf_counter()
-        r = search.run(jax.random.key(2 + k), generations, box)
-        jax.block_until_ready(r.best_fitness)
-        times.append(time.perf_counter() - t0)
+    paper = time_repeats(lambda: jax.block_until_ready(
+        search.run(jax.random.key(1), generations, box).best_fitness), 3, budget_s=1e9)
+    best_s = min(paper["times"])
     row = dict(variant=variant, device=str(jax.devices()[0].device_kind), jax=jax.__version__,
-               paper_compile_s=compile_s, paper_s=min(times),
-               paper_us_per_gen=min(times) / max(generations, 1) * 1e6,
-               paper_best=float(r.best_fitness))
+               paper_compile_s=paper["first_s"], paper_s=best_s,
+               paper_us_per_gen=best_s / max(generations, 1) * 1e6,
+               paper_best=float(paper["result"]))
     if batch:
-        def run(seed):
-            keys = jax.random.split(jax.random.key(seed), batch)
-            out = evolve.run_batch(search, keys, box, in_axes=None, chunk_size=None,
-                                   num_generations=batch_generations)
-            return jax.block_until_ready(out.best_fitness)
-
-        t0 = time.perf_counter()
-        run(3)
-        batch_compile = time.perf_counter() - t0
-        times = []
-        for k in range(2):
-            t0 = time.perf_counter()
-            run(9 + k)
-            times.append(time.perf_counter() - t0)
+        keys = jax.random.split(jax.random.key(3), batch)
+        runs = time_repeats(lambda: jax.block_until_ready(evolve.run_batch(
+            search, keys, box, in_axes=None, chunk_size=None,
+            num_generations=batch_generations).best_fitness), 2, budget_s=1e9)
+        best_s = min(runs["times"])
         evals = batch * search.num_offspring * batch_generations
         row.update(batch=batch, batch_generations=batch_generations,
-                   batch_compile_s=batch_compile, batch_s=min(times),
-                   batch_us_per_gen=min(times) / batch_generations * 1e6,
-                   batch_evals_per_s=evals / min(times))
+                   batch_compile_s=runs["first_s"], batch_s=best_s,
+                   batch_us_per_gen=best_s / batch_generations * 1e6,
+                   batch_evals_per_s=evals / best_s)
     return row
 
 
