@@ -1,6 +1,6 @@
 """Engine and fitness variants side by side on one device, and where a generation's time goes.
 
-    python -m benchmarks.gpu_variants --variants base unred refill-matmul [--json out.json]
+    python -m benchmarks.gpu_variants --variants base nostore refill-matmul [--json out.json]
     python -m benchmarks.gpu_variants --profile [--batch 128] [--json prof.json]
 
 Made for the GPU (one call of the device tool measures everything); it runs anywhere.
@@ -18,15 +18,18 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
 * ``nostore``: ``kinematics.store_once`` as the identity: the joint sines and cosines and the
   box-frame fingertip centres and directions are recomputed inside the kernels that read
   them instead of stored first (4 kernels of a generation on an H100, 14 % of its time).
-* ``refill-matmul``: the compaction of infeasible slots (``evolve._refill_sources``) on the
-  GPU as a 0/1 matrix product (the prefix count) and a binary search, instead of two
-  ``[N, N]`` comparison-sums (:func:`refill_sources_matmul`, equal to the engine's forms:
-  ``tests/test_evolve.py``).
+* ``refill-scatter`` / ``refill-comparison`` / ``refill-matmul``: the compaction of
+  infeasible slots (``evolve._refill_sources``) by that form (``evolve._refill_by_*``) on
+  every platform: a cumulative sum and a scatter (the CPU's form), two ``[N, N]``
+  comparison-sums (the GPU's form), a 0/1 matrix product and a binary search (the
+  candidate).
 
-``--profile``: one process, the default code: the device kernels of 200 generations of the
-paper run and of 50 generations of one vmapped batch, from a ``jax.profiler`` trace (perfetto
-JSON, kernel times from CUPTI), as calls and microseconds per generation, largest first. On a
-CPU the trace holds no device kernels.
+``a+b`` combines variants. ``--chunk C`` runs the batch in chunks of ``C`` searches.
+
+``--profile``: one process, the default code (or one ``--variants`` entry): the device
+kernels of 200 generations of the paper run and of 50 generations of one vmapped batch, from
+a ``jax.profiler`` trace (perfetto JSON, kernel times from CUPTI), as calls and microseconds
+per generation, largest first. On a CPU the trace holds no device kernels.
 """
 
 from __future__ import annotations
@@ -42,26 +45,9 @@ import sys
 import tempfile
 import time
 
-VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "refill-matmul")
+VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "refill-scatter",
+            "refill-comparison", "refill-matmul")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-
-
-def refill_sources_matmul(ok):
-    """``evolve._refill_sources`` by a prefix count as a product with an upper-triangular 0/1
-    matrix (bfloat16 0/1 with float32 sums: exact for ``N <= 2**24``) and a binary search per
-    slot for its source: ``(src [N] int32, count [] int32)``, equal to the engine's forms."""
-    import jax.numpy as jnp
-    import numpy as np
-
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-    upper = jnp.asarray(np.triu(np.ones((n, n), np.float32)), jnp.bfloat16)
-    c = jnp.dot(ok.astype(jnp.bfloat16), upper, preferred_element_type=jnp.float32)
-    c = c.astype(jnp.int32)  # c[i] = number of ok slots in [0, i]
-    count = c[-1]
-    r = (i - c) % jnp.maximum(count, 1)  # a slot that is not ok: its rank among those, mod count
-    src = jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32)
-    return jnp.where(ok | (count == 0), i, src), count
 
 
 class _UnrolledReductions:
@@ -106,25 +92,39 @@ class _UnrolledReductions:
 
 
 def _apply(variant: str) -> int:
-    """Patch jaxgrasp for ``variant`` (before anything is traced); returns the scan unroll."""
+    """Patch jaxgrasp for ``variant`` (before anything is traced); returns the scan unroll.
+
+    ``a+b`` applies ``a`` and ``b``."""
     import jax.numpy as jnp
 
     from jaxgrasp import evolve, fitness, kinematics
 
+    if "+" in variant:
+        return max(_apply(v) for v in variant.split("+"))
     if variant.startswith("unroll="):
         return int(variant.split("=", 1)[1])
     if variant == "unred":
         fitness.jnp = kinematics.jnp = _UnrolledReductions(jnp)
     elif variant == "nostore":
         kinematics.store_once = lambda values, ref: tuple(values)
-    elif variant == "refill-matmul":
-        evolve._refill_sources = refill_sources_matmul
+    elif variant.startswith("refill-"):
+        form = getattr(evolve, "_refill_by_" + variant.split("-", 1)[1], None)
+        if form is None:
+            raise SystemExit(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
+
+        def refill_sources(ok):
+            src, count = form(ok)
+            i = jnp.arange(ok.shape[0], dtype=jnp.int32)
+            return jnp.where(ok | (count == 0), i, src), count
+
+        evolve._refill_sources = refill_sources
     elif variant not in ("base", "cmdbuf"):
         raise SystemExit(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
     return 1
 
 
-def _child(variant: str, generations: int, batch: int, batch_generations: int) -> dict:
+def _child(variant: str, generations: int, batch: int, batch_generations: int,
+           chunk: int | None = None) -> dict:
     unroll = _apply(variant)
     import dataclasses
 
@@ -149,11 +149,11 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int) -
     if batch:
         keys = jax.random.split(jax.random.key(3), batch)
         runs = time_repeats(lambda: jax.block_until_ready(evolve.run_batch(
-            search, keys, box, in_axes=None, chunk_size=None,
+            search, keys, box, in_axes=None, chunk_size=chunk,
             num_generations=batch_generations).best_fitness), 2, budget_s=1e9)
         best_s = min(runs["times"])
         evals = batch * search.num_offspring * batch_generations
-        row.update(batch=batch, batch_generations=batch_generations,
+        row.update(batch=batch, chunk=chunk, batch_generations=batch_generations,
                    batch_compile_s=runs["first_s"], batch_s=best_s,
                    batch_us_per_gen=best_s / batch_generations * 1e6,
                    batch_evals_per_s=evals / best_s)
@@ -185,7 +185,8 @@ def kernel_table(trace_dir: str, generations: int) -> dict:
             "rows": [dict(kernel=n, calls_per_gen=c, us_per_gen=t) for n, c, t in rows]}
 
 
-def profile(batch: int) -> dict:
+def profile(batch: int, variant: str = "base", chunk: int | None = None) -> dict:
+    _apply(variant)
     import jax
 
     from jaxgrasp import evolve
@@ -197,7 +198,7 @@ def profile(batch: int) -> dict:
     if batch:
         keys = jax.random.split(jax.random.key(3), batch)
         cases[f"batch{batch}"] = (50, lambda g: evolve.run_batch(
-            search, keys, box, in_axes=None, num_generations=g, chunk_size=None).best_fitness)
+            search, keys, box, in_axes=None, num_generations=g, chunk_size=chunk).best_fitness)
     out = {}
     for name, (g, fn) in cases.items():
         jax.block_until_ready(fn(g))  # compile
@@ -227,16 +228,20 @@ def main(argv=None) -> dict:
     p.add_argument("--generations", type=int, default=5000)
     p.add_argument("--batch", type=int, default=128, help="searches in the batch case (0: none)")
     p.add_argument("--batch-generations", type=int, default=500)
+    p.add_argument("--chunk", type=int, default=None,
+                   help="run_batch's chunk_size in the batch case (default: one vmap)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per variant process")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--child", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         print(json.dumps(_child(args.child, args.generations, args.batch,
-                                args.batch_generations)))
+                                args.batch_generations, args.chunk)))
         return {}
     if args.profile:
-        result = {"profile": profile(args.batch)}
+        if len(args.variants) != 1:
+            raise SystemExit("--profile takes one variant (a+b combines)")
+        result = {"profile": profile(args.batch, args.variants[0], args.chunk)}
     else:
         rows = []
         for variant in args.variants:
@@ -246,6 +251,8 @@ def main(argv=None) -> dict:
             cmd = [sys.executable, "-m", "benchmarks.gpu_variants", "--child", variant,
                    "--generations", str(args.generations), "--batch", str(args.batch),
                    "--batch-generations", str(args.batch_generations)]
+            if args.chunk:
+                cmd += ["--chunk", str(args.chunk)]
             try:
                 done = subprocess.run(cmd, env=env, capture_output=True, text=True,
                                       timeout=args.timeout)

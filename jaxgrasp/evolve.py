@@ -343,31 +343,51 @@ def _platform_dependent(*args, cpu: Callable, default: Callable):
     return jax.lax.platform_dependent(*args, cpu=cpu, default=default)
 
 
+def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
+    """Sources of :func:`_refill_sources` by a cumulative sum and a scatter (the CPU form)."""
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    c = jnp.cumsum(ok.astype(jnp.int32))
+    rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
+    count = c[-1]
+    return rows[(i - c) % jnp.maximum(count, 1)], count
+
+
+def _refill_by_comparison(ok: Array) -> tuple[Array, Array]:
+    """As :func:`_refill_by_scatter`, by two ``[N, N]`` comparison-sums (one kernel each)."""
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    c = jnp.sum((i[None, :] <= i[:, None]) & ok[None, :], axis=1, dtype=jnp.int32)
+    count = c[-1]
+    r = (i - c) % jnp.maximum(count, 1)
+    return jnp.sum(c[None, :] <= r[:, None], axis=1, dtype=jnp.int32), count
+
+
+def _refill_by_matmul(ok: Array) -> tuple[Array, Array]:
+    """As :func:`_refill_by_scatter`: the prefix count as a product with an upper-triangular
+    0/1 matrix (bfloat16 0/1, float32 sums: exact for ``N < 2**24``; vmapped, one matrix
+    product for the whole batch) and each slot's source by a binary search."""
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    upper = jnp.asarray(np.triu(np.ones((n, n), np.float32)), jnp.bfloat16)
+    c = jnp.dot(ok.astype(jnp.bfloat16), upper, preferred_element_type=jnp.float32)
+    c = c.astype(jnp.int32)  # c[i] = number of ok slots in [0, i]
+    count = c[-1]
+    r = (i - c) % jnp.maximum(count, 1)
+    return jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32), count
+
+
 def _refill_sources(ok: Array) -> tuple[Array, Array]:
     """Where each of ``N`` slots copies its genome from, and the number of ``ok`` slots.
 
     ``ok`` slots keep their own genome; the ``j``-th slot that is not ok gets the ``(j mod
     count)``-th ok one (a compaction by prefix count). If none is ok every slot keeps its own.
     On the CPU a cumulative sum and a scatter are cheapest; elsewhere (GPU) two [N, N]
-    comparison-sums are one kernel each, where XLA splits a cumulative sum into several.
+    comparison-sums are one kernel each, where XLA splits a cumulative sum into several
+    (:func:`_refill_by_matmul` is the candidate to measure against them).
     """
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-
-    def cpu(ok):
-        c = jnp.cumsum(ok.astype(jnp.int32))
-        rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
-        count = c[-1]
-        return rows[(i - c) % jnp.maximum(count, 1)], count
-
-    def default(ok):
-        c = jnp.sum((i[None, :] <= i[:, None]) & ok[None, :], axis=1, dtype=jnp.int32)
-        count = c[-1]
-        r = (i - c) % jnp.maximum(count, 1)
-        return jnp.sum(c[None, :] <= r[:, None], axis=1, dtype=jnp.int32), count
-
-    src, count = _platform_dependent(ok, cpu=cpu, default=default)
-    return jnp.where(ok | (count == 0), i, src), count
+    src, count = _platform_dependent(ok, cpu=_refill_by_scatter, default=_refill_by_comparison)
+    return jnp.where(ok | (count == 0), jnp.arange(ok.shape[0], dtype=jnp.int32), src), count
 
 
 class GeneticSearch:

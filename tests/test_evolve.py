@@ -498,23 +498,48 @@ def test_refill_sources_copy_feasible_in_turn():
     assert int(count) == 0
 
 
-@pytest.mark.parametrize("n", [1, 7, 400, 797])
-def test_refill_sources_forms_agree(monkeypatch, n):
-    """The CPU form, the GPU form and the matrix-product candidate of benchmarks.gpu_variants
-    give the same sources, also with no and with every slot feasible."""
-    from benchmarks.gpu_variants import refill_sources_matmul
+def _refill_reference(ok):
+    """The compaction rule by a Python loop: the j-th slot that is not ok gets the (j mod
+    count)-th ok one; every slot keeps its own when none is ok."""
+    good = [i for i, o in enumerate(ok) if o]
+    if not good:
+        return list(range(len(ok))), 0
+    src, j = [], 0
+    for i, o in enumerate(ok):
+        if o:
+            src.append(i)
+        else:
+            src.append(good[j % len(good)])
+            j += 1
+    return src, len(good)
 
+
+@pytest.mark.parametrize("n", [1, 7, 400, 797])
+@pytest.mark.parametrize("form", ["scatter", "comparison", "matmul"])
+def test_refill_forms_equal_the_rule(n, form):
+    """Each form of the compaction (under vmap and jit) gives the rule's sources, also with
+    no and with every slot feasible."""
     rng = np.random.default_rng(n)
-    ok = jnp.asarray(rng.random((5, n)) < np.array([0.0, 0.1, 0.5, 0.9, 1.0])[:, None])
-    out = {}
-    for branch in ("cpu", "default"):
-        monkeypatch.setattr(evolve, "_FORCE_BRANCH", branch)
-        out[branch] = jax.jit(jax.vmap(evolve._refill_sources))(ok)
-    out["matmul"] = jax.jit(jax.vmap(refill_sources_matmul))(ok)
-    for name in ("default", "matmul"):
-        np.testing.assert_array_equal(out[name][0], out["cpu"][0])
-        np.testing.assert_array_equal(out[name][1], out["cpu"][1])
-    np.testing.assert_array_equal(out["cpu"][1], np.asarray(ok).sum(axis=1))
+    ok = rng.random((5, n)) < np.array([0.0, 0.1, 0.5, 0.9, 1.0])[:, None]
+    fn = getattr(evolve, f"_refill_by_{form}")
+    src, count = jax.jit(jax.vmap(fn))(jnp.asarray(ok))
+    for b in range(5):
+        expect, expect_count = _refill_reference(ok[b])
+        assert int(count[b]) == expect_count
+        if expect_count:
+            np.testing.assert_array_equal(np.where(ok[b], np.arange(n), src[b]), expect)
+
+
+@pytest.mark.parametrize("branch", ["cpu", "default"])
+def test_refill_sources_on_each_platform_branch(monkeypatch, branch):
+    rng = np.random.default_rng(3)
+    ok = rng.random((4, 400)) < np.array([0.0, 0.3, 0.8, 1.0])[:, None]
+    monkeypatch.setattr(evolve, "_FORCE_BRANCH", branch)
+    src, count = jax.jit(jax.vmap(evolve._refill_sources))(jnp.asarray(ok))
+    for b in range(4):
+        expect, expect_count = _refill_reference(ok[b])
+        assert int(count[b]) == expect_count
+        np.testing.assert_array_equal(src[b], expect)
 
 
 @pytest.mark.parametrize("k", [1, 2, 3, 5, 12])
