@@ -18,13 +18,16 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
 * ``nostore``: ``kinematics.store_once`` as the identity: the joint sines and cosines and the
   box-frame fingertip centres and directions are recomputed inside the kernels that read
   them instead of stored first (4 kernels of a generation on an H100, 14 % of its time).
+* ``nobarrier``: the fitness's optimization barrier (the sphere area's per-finger operands,
+  stored once for XLA:CPU) as the identity.
 * ``refill-scatter`` / ``refill-comparison`` / ``refill-matmul``: the compaction of
   infeasible slots (``evolve._refill_sources``) by that form (``evolve._refill_by_*``) on
   every platform: a cumulative sum and a scatter (the CPU's form), two ``[N, N]``
   comparison-sums (the GPU's form), a 0/1 matrix product and a binary search (the
   candidate).
 
-``a+b`` combines variants. ``--chunk C`` runs the batch in chunks of ``C`` searches.
+``a+b`` combines variants. ``--chunk C`` runs the batch in chunks of ``C`` searches;
+``--generations 0`` skips the paper run.
 
 ``--profile``: one process, the default code (or one ``--variants`` entry): the device
 kernels of 200 generations of the paper run and of 50 generations of one vmapped batch, from
@@ -45,9 +48,20 @@ import sys
 import tempfile
 import time
 
-VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "refill-scatter",
+VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "nobarrier", "refill-scatter",
             "refill-comparison", "refill-matmul")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+
+
+class _Override:
+    """``module`` with some attributes replaced (``_Override(jax.lax, cond=...)``)."""
+
+    def __init__(self, module, **attrs):
+        self._module = module
+        self.__dict__.update(attrs)
+
+    def __getattr__(self, name):
+        return getattr(self._module, name)
 
 
 class _UnrolledReductions:
@@ -107,6 +121,9 @@ def _apply(variant: str) -> int:
         fitness.jnp = kinematics.jnp = _UnrolledReductions(jnp)
     elif variant == "nostore":
         kinematics.store_once = lambda values, ref: tuple(values)
+    elif variant == "nobarrier":
+        fitness.jax = _Override(fitness.jax, lax=_Override(
+            fitness.jax.lax, optimization_barrier=lambda x: x))
     elif variant.startswith("refill-"):
         form = getattr(evolve, "_refill_by_" + variant.split("-", 1)[1], None)
         if form is None:
@@ -139,13 +156,14 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int,
     if unroll > 1:
         search = evolve.GeneticSearch(search.fitness, search.lower, search.upper,
                                       **{**dataclasses.asdict(search.config), "unroll": unroll})
-    paper = time_repeats(lambda: jax.block_until_ready(
-        search.run(jax.random.key(1), generations, box).best_fitness), 3, budget_s=1e9)
-    best_s = min(paper["times"])
-    row = dict(variant=variant, device=str(jax.devices()[0].device_kind), jax=jax.__version__,
-               paper_compile_s=paper["first_s"], paper_s=best_s,
-               paper_us_per_gen=best_s / max(generations, 1) * 1e6,
-               paper_best=float(paper["result"]))
+    row = dict(variant=variant, device=str(jax.devices()[0].device_kind), jax=jax.__version__)
+    if generations:
+        paper = time_repeats(lambda: jax.block_until_ready(
+            search.run(jax.random.key(1), generations, box).best_fitness), 3, budget_s=1e9)
+        best_s = min(paper["times"])
+        row.update(paper_compile_s=paper["first_s"], paper_s=best_s,
+                   paper_us_per_gen=best_s / generations * 1e6,
+                   paper_best=float(paper["result"]))
     if batch:
         keys = jax.random.split(jax.random.key(3), batch)
         runs = time_repeats(lambda: jax.block_until_ready(evolve.run_batch(
@@ -265,9 +283,10 @@ def main(argv=None) -> dict:
             if "error" in row:
                 print(f"{variant:16s} failed: {row['error']}", flush=True)
             else:
-                print(f"{variant:16s} paper {row['paper_s']:.3f} s "
-                      f"({row['paper_us_per_gen']:.1f} us/gen, compile "
-                      f"{row['paper_compile_s']:.1f} s, best {row['paper_best']:.4f})"
+                print(f"{variant:16s}"
+                      + (f" paper {row['paper_s']:.3f} s ({row['paper_us_per_gen']:.1f} us/gen,"
+                         f" compile {row['paper_compile_s']:.1f} s, best {row['paper_best']:.4f})"
+                         if "paper_s" in row else "")
                       + (f"; batch {row['batch']}: {row['batch_us_per_gen']:.1f} us/gen, "
                          f"{row['batch_evals_per_s']:.3g} evals/s" if "batch_s" in row
                          else ""), flush=True)
