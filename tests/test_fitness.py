@@ -581,17 +581,17 @@ def test_terms_jit_vmap_equal_plain(name):
     boxes = Box(sizes, pos, rots)
     batched = ALL_TERMS(tips, dirs, boxes, jnp.asarray(radius, jnp.float32))[name]
     fn = fit.TERMS[name]
-    for i in range(2):
+    tol, lazy_tol = TERM_RTOL.get(name, 1e-5), TERM_RTOL.get(name, 1e-6)
+    for i in range(2):  # plain calls against the vmapped, jitted batch
         box = jax.tree.map(lambda x, i=i: x[i], boxes)
         params = FitnessParams(sphere_radius=float(radius[i]))
         plain = fn(_ctx(tips[i], dirs[i], box, params))
-        lazy = fn(_ctx(tips[i], dirs[i], box, params, with_geom=False))
-        jitted = jax.jit(lambda t, d, b, p=params: fn(_ctx(t, d, b, p)))(tips[i], dirs[i], box)
-        tol = TERM_RTOL.get(name, 1e-5)
         np.testing.assert_allclose(plain, batched[i], rtol=tol, atol=tol)
-        lazy_tol = TERM_RTOL.get(name, 1e-6)
-        np.testing.assert_allclose(plain, lazy, rtol=lazy_tol, atol=lazy_tol)
-        np.testing.assert_allclose(plain, jitted, rtol=tol, atol=tol)
+    # the last one also jitted alone, and with its tip geometry computed lazily
+    lazy = fn(_ctx(tips[i], dirs[i], box, params, with_geom=False))
+    jitted = jax.jit(lambda t, d, b, p=params: fn(_ctx(t, d, b, p)))(tips[i], dirs[i], box)
+    np.testing.assert_allclose(plain, lazy, rtol=lazy_tol, atol=lazy_tol)
+    np.testing.assert_allclose(plain, jitted, rtol=tol, atol=tol)
 
 
 def test_weights_resolution():

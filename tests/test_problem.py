@@ -103,20 +103,23 @@ def test_evaluate_is_compiled_once_and_equals_op_by_op():
     a = p.evaluate(POP[3], BOX)
     b = p.evaluate(POP[4], Box((1.0, 1.0, 1.0), (0.5, 0.0, 3.0)))  # same shapes: no recompile
     assert p._report._cache_size() == 1
+    geometric = ("triangle_area", "angle_spread", "tip_z", "sphere_area", "contact_planes",
+                 "raccoon_angle", "face_margin")
+    # op by op: the fitness, the rules and the geometric terms (the solver-based metrics of
+    # this random, rank-deficient grasp are ill-conditioned in float32; their jit/plain
+    # agreement is tested in test_metrics.py, and they cost most of an op-by-op report)
     with jax.disable_jit():
-        plain = p.evaluate(POP[3], BOX)
-    assert a["weights"] == plain["weights"] == {"triangle_area": 1.0, "angle_spread": -1.0,
-                                                  "tip_z": 1.0}
-    for k in ("fitness", "feasible"):
-        np.testing.assert_allclose(a[k], plain[k], rtol=1e-5, atol=1e-6)
-    assert a["components"].keys() == plain["components"].keys()
-    # the geometric terms (the solver-based metrics of this random, rank-deficient grasp are
-    # ill-conditioned in float32; their jit/plain agreement is tested in test_metrics.py)
-    for k in ("triangle_area", "angle_spread", "tip_z", "sphere_area", "contact_planes",
-              "raccoon_angle", "face_margin"):
-        np.testing.assert_allclose(a["components"][k], plain["components"][k], rtol=1e-5,
-                                   atol=1e-6)
-    assert a["rules"].keys() == plain["rules"].keys()
+        fitness, feasible = p.fitness(POP[3], BOX)
+        ctx = p.context(POP[3], BOX)
+        components = {k: p._terms[k](ctx) for k in geometric}
+        _, rules = fit.feasibility(ctx, p.rules, p.extra_rules)
+    assert a["weights"] == {"triangle_area": 1.0, "angle_spread": -1.0, "tip_z": 1.0}
+    np.testing.assert_allclose(a["fitness"], fitness, rtol=1e-5, atol=1e-6)
+    assert bool(a["feasible"]) == bool(feasible)
+    assert set(geometric) < set(a["components"])
+    for k in geometric:
+        np.testing.assert_allclose(a["components"][k], components[k], rtol=1e-5, atol=1e-6)
+    assert {k: bool(v) for k, v in a["rules"].items()} == {k: bool(v) for k, v in rules.items()}
     assert float(b["fitness"]) != float(a["fitness"])
 
 
