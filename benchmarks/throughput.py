@@ -576,7 +576,8 @@ def main(argv=None) -> dict:
             "wall_s: median of the timed runs after one warm-up run (jaxgrasp, NumPy fitness);"
             " NumPy/DEAP GA times are extrapolated per generation from shorter runs "
             "(measured_generations) to the case's generations.",
-            "evaluations include the initial population (N x (1 + init_rounds)).",
+            "evaluations include the initial population (N x (1 + init_rounds)); jaxgrasp "
+            "evaluates max(N, offspring) draws a round (in its generation loop) and uses N.",
             "peak_rss_bytes: largest process RSS sampled during the case (includes the JAX "
             "runtime and earlier cases' memory); ru_maxrss_bytes: process high-water mark.",
             "The machine may be shared: see machine.load_average_at_start.",

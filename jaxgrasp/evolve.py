@@ -29,7 +29,10 @@ One generation (``step``):
    no genome at all is feasible, the population is kept as it is.
 
 The initial population is drawn uniformly in the bounds; infeasible draws are redrawn up to
-``init_rounds`` times.
+``init_rounds`` times. The rounds run in the generation loop (one compiled copy of the fitness
+for a whole run: the compile time of a grasp search fell by a third to two fifths); each
+evaluates ``max(population_size, offspring)`` draws, of which the first ``population_size``
+are used.
 
 Randomness: ``step(key, ...)`` takes two threefry words of ``key`` as the seed of a counter-based
 hash (lowbias32) and draws every number of the generation from it, as one array. ``run`` uses
@@ -81,7 +84,7 @@ class EvolutionState(NamedTuple):
     best_fitness: Array  # [] its fitness
     best_feasible: Array  # [] bool, false until a feasible genome was seen
     generation: Array  # [] int32, generations completed
-    evaluations: Array  # [] int32, fitness evaluations so far
+    evaluations: Array  # [] int32, fitness evaluations so far (initialisation rounds included)
 
 
 class History(NamedTuple):
@@ -343,6 +346,17 @@ def _platform_dependent(*args, cpu: Callable, default: Callable):
     return jax.lax.platform_dependent(*args, cpu=cpu, default=default)
 
 
+def _switch(pred, on_true: Callable, on_false: Callable):
+    """``on_true()`` if ``pred`` else ``on_false()`` (same output types), by computing both
+    and selecting."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true(), on_false())
+
+
+def _opaque(x: Array) -> Array:
+    """``x``, behind an optimization barrier: a constant XLA cannot fold into its consumers."""
+    return jax.lax.optimization_barrier(x)
+
+
 def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
     """Sources of :func:`_refill_sources` by a cumulative sum and a scatter (the CPU form)."""
     n = ok.shape[0]
@@ -544,39 +558,35 @@ class GeneticSearch:
     # -- the ask/tell interface --------------------------------------------------------------
     def _init(self, key: Array, *args) -> EvolutionState:
         n = self.config.population_size
+        if self.fitness is not None:  # the initialisation rounds of the search loop
+            seeds, rounds = self._init_schedule(key)
+            scale = self._mutation_scale(jnp.int32(0))  # unused: no breeding in these rounds
+            body = lambda state, xs: (self._iterate(xs[0], scale, xs[1], state, args)[0], None)
+            return jax.lax.scan(body, self._empty_state(), (seeds, _opaque(rounds)))[0]
+        # ask/tell only: nothing is evaluated yet
+        state = self._empty_state()._replace(
+            population=self._sample_uniform(jax.random.split(key)[0], n),
+            fitness=jnp.full((n,), -self._sign * jnp.inf, jnp.float32))
+        state = state._replace(best_genome=state.population[0])
+        return self._with_best(state, *self._survivors(
+            state.population, state.fitness, state.feasible))[0]
+
+    def _empty_state(self) -> EvolutionState:
+        """The state before initialisation: every slot empty (zeros, infeasible)."""
+        n, d = self.config.population_size, self._layout.size
+        return EvolutionState(
+            population=jnp.zeros((n, d), self._lo.dtype), fitness=jnp.zeros((n,), jnp.float32),
+            feasible=jnp.zeros((n,), bool), best_genome=jnp.zeros((d,), self._lo.dtype),
+            best_fitness=jnp.float32(-self._sign * jnp.inf), best_feasible=jnp.bool_(False),
+            generation=jnp.int32(0), evaluations=jnp.int32(0))
+
+    def _init_schedule(self, key: Array) -> tuple[Array, Array]:
+        """Seeds ``[R + 1, 2]`` and numbers ``[R + 1]`` of the initialisation rounds: round 0
+        draws with ``split(key)[0]``, round ``r >= 1`` with ``fold_in(split(key)[1], r - 1)``."""
         k0, k1 = jax.random.split(key)
-        if self.fitness is None:  # ask/tell only: nothing is evaluated yet
-            population = self._sample_uniform(k0, n)
-            fitness = jnp.full((n,), -self._sign * jnp.inf, jnp.float32)
-            feasible = jnp.zeros((n,), bool)
-            evaluations = jnp.int32(0)
-        else:
-            # Round 0 evaluates the first draw (keys[0] = k0: every slot is still empty);
-            # round r >= 1 redraws the slots still infeasible. One loop, so the compiled
-            # program holds one copy of the fitness for initialisation instead of two.
-            keys = jnp.stack([k0] + [jax.random.fold_in(k1, i)
-                                     for i in range(self.config.init_rounds)])
-
-            def redraw(i, carry):
-                pop, fit, feas = carry
-                fresh = self._sample_uniform(keys[i], n)
-                f2, ok2 = self._evaluate(fresh, args)
-                bad = (i == 0) | ~(feas & ~jnp.isnan(fit))
-                return (jnp.where(bad[:, None], fresh, pop), jnp.where(bad, f2, fit),
-                        jnp.where(bad, ok2, feas))
-
-            # round 0 replaces every slot of this placeholder (``bad`` is all true there)
-            population = jnp.zeros((n, self._layout.size), self._lo.dtype)
-            fitness = jnp.zeros((n,), jnp.float32)
-            feasible = jnp.zeros((n,), bool)
-            population, fitness, feasible = jax.lax.fori_loop(
-                0, 1 + self.config.init_rounds, redraw, (population, fitness, feasible))
-            evaluations = jnp.int32(n * (1 + self.config.init_rounds))
-        state = EvolutionState(
-            population=population, fitness=fitness, feasible=feasible,
-            best_genome=population[0], best_fitness=jnp.float32(-self._sign * jnp.inf),
-            best_feasible=jnp.bool_(False), generation=jnp.int32(0), evaluations=evaluations)
-        return self._with_best(state, *self._survivors(population, fitness, feasible))[0]
+        keys = [k0] + [jax.random.fold_in(k1, i) for i in range(self.config.init_rounds)]
+        return (jnp.stack([_seed(k) for k in keys]),
+                jnp.arange(1 + self.config.init_rounds, dtype=jnp.int32))
 
     def _ask(self, key: Array, state: EvolutionState) -> tuple[PyTree, EvolutionState]:
         """Offspring to evaluate: a batched genome pytree with ``num_offspring`` members."""
@@ -674,6 +684,14 @@ class GeneticSearch:
 
     def _tell_flat(self, state, flat, fitness, feasible) -> tuple[EvolutionState, Array]:
         """The next state, and the sum of its fitness values (for the history)."""
+        state = state._replace(generation=state.generation + 1,
+                               evaluations=state.evaluations + self.num_offspring)
+        return self._with_best(state, *self._survivors(*self._members(state, flat, fitness,
+                                                                      feasible)))
+
+    def _members(self, state, flat, fitness, feasible) -> tuple[Array, Array, Array]:
+        """The next population before survival: the elites of ``state`` and the surviving
+        children of the ``num_offspring`` evaluated ``flat`` (``[N, D]``, ``[N]``, ``[N]``)."""
         c = self.config
         if c.keep_better_sibling:  # the better of each pair of siblings
             p = self.num_children
@@ -689,34 +707,90 @@ class GeneticSearch:
             flat = jnp.concatenate([take(state.population), flat])
             fitness = jnp.concatenate([take(state.fitness), fitness])
             feasible = jnp.concatenate([take(state.feasible), feasible])
-        state = state._replace(generation=state.generation + 1,
-                               evaluations=state.evaluations + self.num_offspring)
-        return self._with_best(state, *self._survivors(flat, fitness, feasible))
+        return flat, fitness, feasible
 
-    def _advance(self, seed: Array, scale: Array, state: EvolutionState, args):
-        offspring = _materialize_on_cpu(self._offspring(seed, state, scale))
-        fitness, feasible = self._evaluate(offspring, args)
-        return self._tell_flat(state, offspring, fitness, feasible)
+    def _iterate(self, seed: Array, scale: Array, init_round: Array, state: EvolutionState,
+                 args) -> tuple[EvolutionState, Array]:
+        """One pass of the search loop: one generation, or initialisation round ``init_round``.
+
+        ``init_round`` (int32 scalar): ``r >= 0`` for initialisation round ``r``, negative for
+        a generation. The initialisation runs in the
+        loop so that a whole run compiles the fitness once (two copies took twice the compile
+        time): round 0 fills every slot with a uniform draw, round ``r >= 1`` redraws the slots
+        still infeasible, and after round ``init_rounds`` infeasible slots are refilled and the
+        best so far is set. A round evaluates ``max(N, num_offspring)`` draws, as a generation
+        evaluates its offspring; the first ``N`` fill the slots. Returns the next state and the
+        sum of its fitness values (for the history).
+        """
+        c = self.config
+        n, m = c.population_size, self.num_offspring
+        rows = max(n, m)
+        init = init_round >= 0
+
+        def draw():
+            u = _to_uniform(_hash_bits(seed, (rows, self._layout.size)))
+            return self._lo + u * (self._hi - self._lo)
+
+        def breed():
+            children = self._offspring(seed, state, scale)
+            return children if rows == m else children[jnp.arange(rows) % m]
+
+        candidates = _materialize_on_cpu(_switch(init, draw, breed))
+        fitness, feasible = self._evaluate(candidates, args)
+
+        def redrawn():  # round 0 fills every slot, later rounds the infeasible ones
+            bad = (init_round == 0) | ~(state.feasible & ~jnp.isnan(state.fitness))
+            pick = lambda new, old: jnp.where(
+                bad.reshape((n,) + (1,) * (old.ndim - 1)), new[:n], old)
+            return (pick(candidates, state.population), pick(fitness, state.fitness),
+                    pick(feasible, state.feasible))
+
+        flat, fit, feas = _switch(init, redrawn, lambda: self._members(
+            state, candidates[:m], fitness[:m], feasible[:m]))
+        state = state._replace(
+            generation=state.generation + jnp.where(init, 0, 1).astype(jnp.int32),
+            evaluations=state.evaluations + jnp.where(init, rows, m).astype(jnp.int32),
+            # until a feasible genome is seen the "best" is the first slot
+            best_genome=jnp.where(init & ~state.best_feasible, flat[0], state.best_genome))
+        unsettled = init & (init_round < c.init_rounds)  # a round before the last: no survival
+        return _switch(
+            unsettled,
+            lambda: (state._replace(population=flat, fitness=fit, feasible=feas),
+                     jnp.float32(0.0)),
+            lambda: self._with_best(state, *self._survivors(flat, fit, feas)))
 
     def _step(self, key: Array, state: EvolutionState, *args) -> EvolutionState:
-        return self._advance(_seed(key), self._mutation_scale(state.generation), state, args)[0]
+        # a generation as run's loop body computes it (see _run_impl)
+        return self._iterate(_seed(key), self._mutation_scale(state.generation),
+                             _opaque(jnp.int32(-1)), state, args)[0]
 
     # -- whole runs ----------------------------------------------------------------------------
     def _run_impl(self, key: Array, num_generations: int, state: EvolutionState | None, args):
         k_init, k_gen = jax.random.split(key)
-        if state is None:
-            state = self._init(k_init, *args)
         # Everything a generation needs from its number is computed before the loop, so that the
         # loop body has no threefry and no schedule: generation g uses step(fold_in(k_gen, g)).
-        generations = state.generation + jnp.arange(num_generations, dtype=jnp.int32)
+        first = jnp.int32(0) if state is None else state.generation
+        generations = first + jnp.arange(num_generations, dtype=jnp.int32)
         seeds = jax.vmap(lambda g: _seed(jax.random.fold_in(k_gen, g)))(generations)
+        rounds, skip = jnp.full((num_generations,), -1, jnp.int32), 0
+        if state is None:  # the initialisation rounds run first, in the same loop
+            init_seeds, init_rounds = self._init_schedule(k_init)
+            skip = init_rounds.shape[0]
+            seeds = jnp.concatenate([init_seeds, seeds])
+            generations = jnp.concatenate([jnp.zeros((skip,), jnp.int32), generations])
+            rounds = jnp.concatenate([init_rounds, rounds])
+            state = self._empty_state()
+        # Every iteration, of a resumed run or of an unrolled loop's remainder too, is the same
+        # loop body: the same compiled arithmetic, so a split run gives the same genomes bit
+        # for bit. Hidden from XLA, the constant rounds cannot fold the body's branches away.
+        rounds = _opaque(rounds)
         scales = (jax.vmap(self.config.mutation_scale)(generations)
                   if callable(self.config.mutation_scale) else None)
 
         def body(state, xs):
-            seed, scale = xs
-            state, total = self._advance(seed, self._scale if scale is None else scale, state,
-                                         args)
+            seed, scale, init_round = xs
+            state, total = self._iterate(seed, self._scale if scale is None else scale,
+                                         init_round, state, args)
             # After survival either every member is feasible or none is (see _refill_sources).
             ok = state.feasible[0]
             stats = jnp.stack([state.best_fitness,
@@ -724,8 +798,9 @@ class GeneticSearch:
                                ok.astype(jnp.float32)])
             return state, stats
 
-        state, stats = jax.lax.scan(body, state, (seeds, scales), length=num_generations,
-                                    unroll=self.config.unroll)
+        state, stats = jax.lax.scan(body, state, (seeds, scales, rounds),
+                                    length=skip + num_generations, unroll=self.config.unroll)
+        stats = stats[skip:]
         history = History(best=stats[:, 0], mean=stats[:, 1], feasible_fraction=stats[:, 2])
         return RunResult(self._unravel(state.best_genome), state.best_fitness,
                          state.best_feasible, state, history)
