@@ -1,0 +1,93 @@
+"""Compile time of the programs a grasp search compiles, side by side in one process.
+
+    python -m benchmarks.compile_time [--generations 200] [--json FILE]
+
+The default problem of ``python -m jaxgrasp.run`` (Salisbury hand, long box, every default
+term and rule). For each program: tracing and lowering (Python/JAX) and XLA's compile, in
+seconds; the persistent compilation cache is not used. The programs:
+
+* ``fitness``: the population's fitness alone (``vmap`` over 796 genomes, the box an argument
+  as in the search) — one copy of the fitness, the unit the others are measured in;
+* ``run``: a whole search (``search.run``: initialisation and generation loop);
+* ``run_resumed``: the generation loop alone (``search.run(..., state=...)``);
+* ``evaluate``: the full report of one grasp (``problem.evaluate``);
+* ``grasp_quality``: the CLI's literature metrics of one grasp (``run.grasp_quality``).
+
+``run / fitness`` and ``run / run_resumed`` are the ratios to read: the initialisation shares
+the loop's compiled fitness since session 7 (``run / run_resumed`` near 1; it was about 1.7
+with a loop of its own).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+
+def _timed(fn, *args) -> dict:
+    t0 = time.perf_counter()
+    lowered = fn.lower(*args)
+    t1 = time.perf_counter()
+    lowered.compile()
+    t2 = time.perf_counter()
+    return {"trace_lower_s": t1 - t0, "xla_s": t2 - t1, "total_s": t2 - t0}
+
+
+def measure(generations: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from jaxgrasp import run as cli
+    from jaxgrasp.config import resolve
+
+    problem, box, search = cli.build(resolve())
+    key = jax.random.key(0)
+    q = jnp.zeros(problem.genome_shape)
+    state = search.init(key, box)
+    population = jnp.zeros((search.num_offspring, *problem.genome_shape))
+    out = {
+        "fitness": _timed(jax.jit(jax.vmap(problem.fitness, in_axes=(0, None))), population,
+                          box),
+        "run": _timed(jax.jit(search._run_impl, static_argnums=(1,)), key, generations, None,
+                      (box,)),
+        "run_resumed": _timed(jax.jit(search._run_impl, static_argnums=(1,)), key, generations,
+                              state, (box,)),
+        "evaluate": _timed(jax.jit(problem._report_impl), q, box),
+        "grasp_quality": _timed(jax.jit(lambda q, box: cli.grasp_quality(problem, q, box)),
+                                q, box),
+    }
+    unit = out["fitness"]["total_s"]
+    for row in out.values():
+        row["per_fitness"] = row["total_s"] / unit
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.compile_time",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--generations", type=int, default=200, help="scan length of the runs")
+    p.add_argument("--json", metavar="FILE")
+    args = p.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    from benchmarks.common import machine_info, package_versions
+
+    cases = measure(args.generations)
+    print(f"{'program':16s} {'trace+lower':>12s} {'XLA':>8s} {'total':>8s} {'/ fitness':>10s}")
+    for name, row in cases.items():
+        print(f"{name:16s} {row['trace_lower_s']:10.2f} s {row['xla_s']:6.2f} s "
+              f"{row['total_s']:6.2f} s {row['per_fitness']:9.2f}x")
+    ratio = cases["run"]["total_s"] / cases["run_resumed"]["total_s"]
+    print(f"run / run_resumed: {ratio:.2f}")
+    result = {"cases": cases, "run_over_resumed": ratio, "generations": args.generations,
+              "machine": machine_info(), "versions": package_versions()}
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()
