@@ -714,13 +714,15 @@ class GeneticSearch:
         """One pass of the search loop: one generation, or initialisation round ``init_round``.
 
         ``init_round`` (int32 scalar): ``r >= 0`` for initialisation round ``r``, negative for
-        a generation. The initialisation runs in the
-        loop so that a whole run compiles the fitness once (two copies took twice the compile
-        time): round 0 fills every slot with a uniform draw, round ``r >= 1`` redraws the slots
-        still infeasible, and after round ``init_rounds`` infeasible slots are refilled and the
-        best so far is set. A round evaluates ``max(N, num_offspring)`` draws, as a generation
-        evaluates its offspring; the first ``N`` fill the slots. Returns the next state and the
-        sum of its fitness values (for the history).
+        a generation. The initialisation runs in the loop so that a whole run compiles the
+        fitness once (with a loop of its own, a grasp search compiled in 8.8 s instead of 5.0 s
+        on the CPU, benchmarks/RESULTS.md): round 0 fills every slot with a uniform draw, round
+        ``r >= 1`` redraws the slots still infeasible, and after round ``init_rounds``
+        infeasible slots are refilled and the best so far is set. A round evaluates
+        ``max(N, num_offspring)`` draws, as a generation evaluates its offspring; the first
+        ``N`` fill the slots. Both kinds of pass are computed and one is selected (a
+        ``lax.cond`` compiled the generation's arithmetic differently from a standalone
+        ``step``). Returns the next state and the sum of its fitness values (for the history).
         """
         c = self.config
         n, m = c.population_size, self.num_offspring
