@@ -521,8 +521,9 @@ class GeneticSearch:
         ok = feasible & ~jnp.isnan(fitness)
         return jnp.where(ok, self._sign * fitness, -jnp.inf)
 
-    def _sample_uniform(self, key: Array, n: int) -> Array:
-        u = _uniform(key, (n, self._layout.size))
+    def _sample_uniform(self, seed: Array, n: int) -> Array:
+        """``[n, D]`` genomes uniform in the bounds, from ``seed [2]`` (see :func:`_seed`)."""
+        u = _to_uniform(_hash_bits(seed, (n, self._layout.size)))
         return self._lo + u * (self._hi - self._lo)
 
     def _survivors(self, population, fitness, feasible):
@@ -565,7 +566,7 @@ class GeneticSearch:
             return jax.lax.scan(body, self._empty_state(), (seeds, _opaque(rounds)))[0]
         # ask/tell only: nothing is evaluated yet
         state = self._empty_state()._replace(
-            population=self._sample_uniform(jax.random.split(key)[0], n),
+            population=self._sample_uniform(_seed(jax.random.split(key)[0]), n),
             fitness=jnp.full((n,), -self._sign * jnp.inf, jnp.float32))
         state = state._replace(best_genome=state.population[0])
         return self._with_best(state, *self._survivors(
@@ -719,8 +720,9 @@ class GeneticSearch:
         on the CPU, benchmarks/RESULTS.md): round 0 fills every slot with a uniform draw, round
         ``r >= 1`` redraws the slots still infeasible, and after round ``init_rounds``
         infeasible slots are refilled and the best so far is set. A round evaluates
-        ``max(N, num_offspring)`` draws, as a generation evaluates its offspring; the first
-        ``N`` fill the slots. Both kinds of pass are computed and one is selected (a
+        ``max(N, num_offspring)`` draws, as a generation evaluates its offspring (and, where
+        ``N > num_offspring``, ``N - num_offspring`` repeats of them); the first ``N`` draws
+        fill the slots. Both kinds of pass are computed and one is selected (a
         ``lax.cond`` compiled the generation's arithmetic differently from a standalone
         ``step``). Returns the next state and the sum of its fitness values (for the history).
         """
@@ -729,11 +731,9 @@ class GeneticSearch:
         rows = max(n, m)
         init = init_round >= 0
 
-        def draw():
-            u = _to_uniform(_hash_bits(seed, (rows, self._layout.size)))
-            return self._lo + u * (self._hi - self._lo)
+        draw = lambda: self._sample_uniform(seed, rows)
 
-        def breed():
+        def breed():  # with N > num_offspring, repeats of the offspring fill the other rows
             children = self._offspring(seed, state, scale)
             return children if rows == m else children[jnp.arange(rows) % m]
 
