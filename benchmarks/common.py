@@ -58,6 +58,18 @@ def package_versions() -> dict:
     return out
 
 
+def finish(result: dict, path: str | None) -> dict:
+    """``result`` with the machine and package versions added, written as JSON to ``path``
+    (when given)."""
+    import json
+
+    result.update(machine=machine_info(), versions=package_versions())
+    if path:
+        with open(path, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
 def ru_maxrss_bytes() -> int:
     """The process's high-water resident set size (Linux reports KiB)."""
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

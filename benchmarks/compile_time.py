@@ -21,7 +21,6 @@ with a loop of its own).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 
@@ -72,7 +71,7 @@ def main(argv=None) -> dict:
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)
-    from benchmarks.common import machine_info, package_versions
+    from benchmarks.common import finish
 
     cases = measure(args.generations)
     print(f"{'program':16s} {'trace+lower':>12s} {'XLA':>8s} {'total':>8s} {'/ fitness':>10s}")
@@ -81,12 +80,8 @@ def main(argv=None) -> dict:
               f"{row['total_s']:6.2f} s {row['per_fitness']:9.2f}x")
     ratio = cases["run"]["total_s"] / cases["run_resumed"]["total_s"]
     print(f"run / run_resumed: {ratio:.2f}")
-    result = {"cases": cases, "run_over_resumed": ratio, "generations": args.generations,
-              "machine": machine_info(), "versions": package_versions()}
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
-    return result
+    return finish({"cases": cases, "run_over_resumed": ratio, "generations": args.generations},
+                  args.json)
 
 
 if __name__ == "__main__":

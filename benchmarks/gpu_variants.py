@@ -291,13 +291,9 @@ def main(argv=None) -> dict:
                          f"{row['batch_evals_per_s']:.3g} evals/s" if "batch_s" in row
                          else ""), flush=True)
         result = {"variants": rows}
-    from benchmarks.common import machine_info, package_versions
+    from benchmarks.common import finish
 
-    result.update(machine=machine_info(), versions=package_versions())
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
-    return result
+    return finish(result, args.json)
 
 
 if __name__ == "__main__":
