@@ -11,7 +11,8 @@ seconds; the persistent compilation cache is not used. The programs:
 * ``run``: a whole search (``search.run``: initialisation and generation loop);
 * ``run_resumed``: the generation loop alone (``search.run(..., state=...)``);
 * ``evaluate``: the full report of one grasp (``problem.evaluate``);
-* ``grasp_quality``: the CLI's literature metrics of one grasp (``run.grasp_quality``).
+* ``grasp_quality``: the CLI's literature metrics of one grasp (``run.grasp_quality``);
+* ``report``: both, as the CLI compiles them (one program, ``run.report_values``).
 
 ``run / fitness`` and ``run / run_resumed`` are the ratios to read: the initialisation shares
 the loop's compiled fitness since session 7 (``run / run_resumed`` near 1; it was about 1.7
@@ -55,6 +56,7 @@ def measure(generations: int) -> dict:
         "evaluate": _timed(jax.jit(problem._report_impl), q, box),
         "grasp_quality": _timed(jax.jit(lambda q, box: cli.grasp_quality(problem, q, box)),
                                 q, box),
+        "report": _timed(jax.jit(lambda q, box: cli.report_values(problem, q, box)), q, box),
     }
     unit = out["fitness"]["total_s"]
     for row in out.values():

@@ -426,8 +426,7 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
     import jaxgrasp
 
     q = search.genome(state.best_genome)
-    ev = problem.evaluate(q, box)
-    quality = jax.jit(grasp_quality, static_argnums=0)(problem, q, box)
+    ev, quality = jax.jit(lambda q, box: report_values(problem, q, box))(q, box)
     kin = ev["kinematics"]
     comps = {k: float(v) for k, v in ev["components"].items()}
     weights = dict(problem.weights)
@@ -471,6 +470,13 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
             restart_best_fitness=[float(v) if np.isfinite(v) else None for v in fit],
             restart_best_feasible=np.asarray(restarts.best_feasible, bool).tolist())
     return result
+
+
+def report_values(problem, q, box) -> tuple[dict, dict]:
+    """``(problem.evaluate(q, box), grasp_quality(problem, q, box))``, jit-able: the report
+    compiles as one program, so that what the two share (kinematics, contacts) compiles once
+    (about 1.5 s less than two programs on the 2-core CPU, benchmarks/RESULTS.md)."""
+    return problem.evaluate(q, box), grasp_quality(problem, q, box)
 
 
 def grasp_quality(problem, q, box) -> dict:

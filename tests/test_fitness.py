@@ -80,8 +80,10 @@ def test_palm_rule():
     box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 3.0))
     up = jnp.zeros((3, 3))  # fingers straight up
     flat = up.at[:, 1].set(-jnp.pi / 2)  # proximal links lying in the palm plane
-    assert bool(problem.evaluate(up, box)["rules"]["palm"])
-    assert not bool(problem.evaluate(flat, box)["rules"]["palm"])
+    # the report's palm rule alone (XLA drops the rest of the report: a fast compile)
+    palm = jax.jit(lambda q, box: problem.evaluate(q, box)["rules"]["palm"])
+    assert bool(palm(up, box))
+    assert not bool(palm(flat, box))
 
 
 _ALL_TERMS = jax.jit(jax.vmap(_all_terms))
@@ -428,9 +430,17 @@ def test_segment_hits_box_against_sampling():
 FAR_BOX = Box((1, 1, 1), (0, 0, 10.0))
 
 
+@jax.jit
+def _rules(q, box, params):
+    return fit.feasibility(fit.make_context(HAND, q, box, params))
+
+
 def _r(q, box=FAR_BOX, params=DEFAULT_PARAMS):
-    _, feasible, reasons = EVAL(np.asarray(q)[None], box, params)
-    return bool(feasible[0]), {k: bool(v[0]) for k, v in reasons.items()}
+    """Feasibility and rules of one genome (the rules alone: a small program per box)."""
+    params = params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in
+                                params._asdict().items() if k != "finger_roles"})
+    feasible, reasons = _rules(jnp.asarray(q, jnp.float32), box, params)
+    return bool(feasible), {k: bool(v) for k, v in reasons.items()}
 
 
 def test_rules_hand_worked():
@@ -601,10 +611,15 @@ def test_weights_resolution():
         fit.resolve_terms({"nope": 1.0})
     w, terms = fit.resolve_terms({"sphere_area": 2.0}, {"mine": lambda c: 1.0})
     assert w == {"sphere_area": 2.0, "mine": 1.0}
-    run = jax.jit(lambda q, box: fit.evaluate(q, HAND, box, weights={"sphere_area": 2.0},
-                                              extra_terms={"mine": lambda c: 1.0}))
-    total, feasible, comps = run(jnp.zeros((3, 3)), Box((1, 1, 1), (0, 0, 3)))
-    np.testing.assert_allclose(total, 2 * comps["sphere_area"] + 1.0, rtol=1e-6)
+    evaluate = lambda q, box: fit.evaluate(q, HAND, box, weights={"sphere_area": 2.0},
+                                           extra_terms={"mine": lambda c: 1.0})
+    box = Box((2.0, 1.0, 1.0), (0, 0, 3.6))  # the fingertips (z = 3.41) touch its bottom face
+    # the total and the one weighted built-in term (XLA drops the other terms: a fast compile)
+    total, area = jax.jit(lambda q, box: (lambda t, f, c: (t, c["sphere_area"]))(
+        *evaluate(q, box)))(jnp.zeros((3, 3)), box)
+    assert float(area) > 0.1
+    np.testing.assert_allclose(total, 2 * area + 1.0, rtol=1e-6)
+    _, _, comps = jax.eval_shape(evaluate, jnp.zeros((3, 3)), box)
     assert set(comps) == set(fit.TERMS) | {"mine"}
 
 

@@ -192,11 +192,14 @@ def test_compiled_fitness_matches_components_and_plain():
     value, feasible = jax.block_until_ready(over_boxes(q, stack_boxes(boxes)))
     # the components one box at a time (each its own compiled call): the same arithmetic as
     # the fused program above, compiled separately
-    components = jax.jit(jax.vmap(lambda g, box: pb.evaluate(g, box)["components"],
-                                  in_axes=(0, None)))
+    # (the weighted components only: XLA drops the others, and compiles fast)
+    weighted = {k: w for k, w in pb.weights.items() if w}
+    components = jax.jit(jax.vmap(
+        lambda g, box: {k: pb.evaluate(g, box)["components"][k] for k in weighted},
+        in_axes=(0, None)))
     for b, box in enumerate(boxes):
         out = jax.block_until_ready(components(q[b], box))
-        expect = sum(w * np.asarray(out[k]) for k, w in pb.weights.items())
+        expect = sum(w * np.asarray(out[k]) for k, w in weighted.items())
         np.testing.assert_allclose(value[b], expect, rtol=1e-5, atol=1e-5)
     for b, box in enumerate(boxes):
         v, f = pb.fitness(q[b, 11 * b], box)
