@@ -153,7 +153,9 @@ def test_drop_replace_and_add_terms():
 def test_rule_selection_and_extra_rules():
     p = GraspProblem(rules=("link_collision",), extra_rules={"high": lambda c: jnp.all(
         c.kin.fingertips[:, 2] > 2.0)})
-    out = jax.jit(jax.vmap(p.evaluate, in_axes=(0, None)))(POP, BOX)
+    # the report's rules and feasibility only (XLA drops its terms: a fast compile)
+    out = jax.jit(jax.vmap(lambda q, box: {k: p.evaluate(q, box)[k] for k in ("rules", "feasible")},
+                           in_axes=(0, None)))(POP, BOX)
     assert set(out["rules"]) == {"link_collision", "high"}
     np.testing.assert_array_equal(out["feasible"],
                                   np.asarray(out["rules"]["link_collision"])
