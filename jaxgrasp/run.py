@@ -475,7 +475,7 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
 def report_values(problem, q, box) -> tuple[dict, dict]:
     """``(problem.evaluate(q, box), grasp_quality(problem, q, box))``, jit-able: the report
     compiles as one program, so that what the two share (kinematics, contacts) compiles once
-    (about 1.5 s less than two programs on the 2-core CPU, benchmarks/RESULTS.md)."""
+    (1.8 s less than two programs on the 2-core CPU, benchmarks/RESULTS.md)."""
     return problem.evaluate(q, box), grasp_quality(problem, q, box)
 
 

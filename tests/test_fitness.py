@@ -117,13 +117,17 @@ EVAL_PAD = 320
 DEFAULT_PARAMS = FitnessParams(min_tip_separation=0.75)  # same pytree structure everywhere
 
 
+def _traced(params):
+    """``params`` with float32 array leaves: one pytree structure, compiled once for all."""
+    return params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in
+                              params._asdict().items() if k != "finger_roles"})
+
+
 def EVAL(q, box, params=DEFAULT_PARAMS):
     """Terms, feasibility and rules of genomes ``q [B, 3, 3]`` (padded: one compilation)."""
     q = jnp.asarray(q, jnp.float32)
     n = q.shape[0]
-    params = params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in
-                                params._asdict().items() if k != "finger_roles"})
-    out = _eval_batch(_pad(q, EVAL_PAD), box, params)
+    out = _eval_batch(_pad(q, EVAL_PAD), box, _traced(params))
     return jax.tree.map(lambda x: x[:n], out)
 
 
@@ -437,9 +441,7 @@ def _rules(q, box, params):
 
 def _r(q, box=FAR_BOX, params=DEFAULT_PARAMS):
     """Feasibility and rules of one genome (the rules alone: a small program per box)."""
-    params = params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in
-                                params._asdict().items() if k != "finger_roles"})
-    feasible, reasons = _rules(jnp.asarray(q, jnp.float32), box, params)
+    feasible, reasons = _rules(jnp.asarray(q, jnp.float32), box, _traced(params))
     return bool(feasible), {k: bool(v) for k, v in reasons.items()}
 
 
