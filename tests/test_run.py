@@ -94,18 +94,22 @@ population = 30
 generations = 10
 seed = 3
 """)
-    out = tmp_path / "o"
-    assert cli.main(["--config", str(toml), "--size", "1.2", "1", "1", "--weights",
-                     "raccoon_angle=2", "--out", str(out), "--no-plots", "--no-progress"]) == 0
-    r = result_of(out)
-    assert r["preset"] == "small"
-    assert r["object"]["size"] == [1.2, 1.0, 1.0]  # the flag beats the file
-    assert r["object"]["position"] == [0.0, 0.0, 2.75]  # from the preset
-    np.testing.assert_allclose(r["object"]["rotation"][0][:2],
+    # what main() resolves and builds before it searches (result.json copies these; the
+    # other tests here check that it does): no search, nothing compiled
+    cfg = cli.config_from_args(cli.parser().parse_args(
+        ["--config", str(toml), "--size", "1.2", "1", "1", "--weights", "raccoon_angle=2"]))
+    problem, box, search = cli.build(cfg)
+    assert cfg.preset == "small"
+    assert list(cfg.size) == [1.2, 1.0, 1.0]  # the flag beats the file
+    assert list(cfg.position) == [0.0, 0.0, 2.75]  # from the preset
+    np.testing.assert_allclose(np.asarray(cfg.rotation())[0][:2],
                                [np.cos(np.pi / 6), -np.sin(np.pi / 6)], atol=1e-12)
-    assert r["sphere_radius"] == 0.6 and r["population"] == 30 and r["seed"] == 3
-    assert r["weights"]["triangle_area"] == 0.5 and r["weights"]["raccoon_angle"] == 2.0
-    assert r["weights"]["sphere_area"] == 1.0
+    np.testing.assert_allclose(box.rotation, cfg.rotation(), atol=1e-7)
+    assert cfg.sphere_radius == 0.6 and float(problem.params.sphere_radius) == np.float32(0.6)
+    assert cfg.search.population == 30 and search.config.population_size == 30
+    assert cfg.search.seed == 3 and cfg.search.generations == 10
+    w = dict(problem.weights)
+    assert w["triangle_area"] == 0.5 and w["raccoon_angle"] == 2.0 and w["sphere_area"] == 1.0
 
 
 @pytest.mark.parametrize("args, message", [
