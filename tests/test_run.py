@@ -1,6 +1,8 @@
 """End-to-end tests of the command line: python -m jaxgrasp.run."""
 
+import contextlib
 import csv
+import io
 import json
 import os
 import signal
@@ -29,10 +31,18 @@ def result_of(directory):
 
 
 @pytest.fixture(scope="module")
-def small_run(tmp_path_factory):
+def small_run_and_stdout(tmp_path_factory):
+    """The output folder of one SMALL run and what it printed."""
     out = tmp_path_factory.mktemp("run")
-    assert cli.main([*SMALL, "--out", str(out)]) == 0
-    return out
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert cli.main([*SMALL, "--out", str(out)]) == 0
+    return out, printed.getvalue()
+
+
+@pytest.fixture(scope="module")
+def small_run(small_run_and_stdout):
+    return small_run_and_stdout[0]
 
 
 def test_outputs_are_complete(small_run):
@@ -60,9 +70,8 @@ def test_outputs_are_complete(small_run):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
 
 
-def test_summary_is_printed(capsys):
-    code, out, err = run_cli([*SMALL, "--no-plots"], capsys)  # small_run's programs
-    assert code == 0
+def test_summary_is_printed(small_run_and_stdout):
+    out = small_run_and_stdout[1]
     assert "fitness" in out and "feasible" in out and "evaluations" in out
     for term in ("sphere_area", "triangle_area", "angle_spread", "contact_planes",
                  "raccoon_angle"):
