@@ -616,9 +616,11 @@ def test_weights_resolution():
     evaluate = lambda q, box: fit.evaluate(q, HAND, box, weights={"sphere_area": 2.0},
                                            extra_terms={"mine": lambda c: 1.0})
     box = Box((2.0, 1.0, 1.0), (0, 0, 3.6))  # the fingertips (z = 3.41) touch its bottom face
-    # the total and the one weighted built-in term (XLA drops the other terms: a fast compile)
-    total, area = jax.jit(lambda q, box: (lambda t, f, c: (t, c["sphere_area"]))(
-        *evaluate(q, box)))(jnp.zeros((3, 3)), box)
+    def total_and_area(q, box):  # XLA drops the terms it does not return: a fast compile
+        total, _, components = evaluate(q, box)
+        return total, components["sphere_area"]
+
+    total, area = jax.jit(total_and_area)(jnp.zeros((3, 3)), box)
     assert float(area) > 0.1
     np.testing.assert_allclose(total, 2 * area + 1.0, rtol=1e-6)
     _, _, comps = jax.eval_shape(evaluate, jnp.zeros((3, 3)), box)
