@@ -197,8 +197,9 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     out = tmp_path / "sigint"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "jaxgrasp.run", "--population", "20", "--generations",
-         "1000000", "--chunk", "10", "--no-plots", "--out", str(out)],
+        # SMALL's population and chunk: its compiled programs come from the shared cache
+        [sys.executable, "-m", "jaxgrasp.run", "--population", "40", "--generations",
+         "1000000", "--chunk", "20", "--no-plots", "--out", str(out)],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
         # as from a terminal: a pytest-xdist worker ignores SIGINT, and a child inherits that
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
