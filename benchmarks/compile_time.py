@@ -14,6 +14,12 @@ seconds; the persistent compilation cache is not used. The programs:
 * ``grasp_quality``: the CLI's literature metrics of one grasp (``run.grasp_quality``);
 * ``report``: both, as the CLI compiles them (one program, ``run.report_values``).
 
+``--cli R``: also the whole default job, ``python -m jaxgrasp.run --no-cache`` (nothing written), as
+separate processes, R times each way, alternating: its programs compiled one after another
+as they are needed (``--compile-threads 0``) and side by side in threads, the report's
+beside the search's and their run (the default); seconds of the process, the printed search
+wall time, and the fitness (the same in both).
+
 ``run / fitness`` and ``run / run_resumed`` are the ratios to read: the initialisation shares
 the loop's compiled fitness since session 7 (``run / run_resumed`` near 1; it was about 1.7
 with a loop of its own).
@@ -64,10 +70,33 @@ def measure(generations: int) -> dict:
     return out
 
 
+def cli_wall(repeats: int) -> dict:
+    """The default job's process wall time, programs compiled one by one vs side by side."""
+    import re
+    import subprocess
+    import sys
+
+    ways = {"one_by_one": ["--compile-threads", "0"], "side_by_side": []}
+    rows = {name: {"process_s": [], "search_wall_s": [], "fitness": []} for name in ways}
+    for _ in range(repeats):
+        for name, extra in ways.items():
+            t0 = time.perf_counter()
+            done = subprocess.run([sys.executable, "-m", "jaxgrasp.run", "--no-cache",
+                                   "--no-progress", *extra],
+                                  capture_output=True, text=True, check=True)
+            rows[name]["process_s"].append(time.perf_counter() - t0)
+            text = done.stdout
+            rows[name]["search_wall_s"].append(float(re.search(r"wall time ([\d.]+) s", text)[1]))
+            rows[name]["fitness"].append(float(re.search(r"fitness\s+([-\d.]+)", text)[1]))
+    return rows
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m benchmarks.compile_time",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("--generations", type=int, default=200, help="scan length of the runs")
+    p.add_argument("--cli", type=int, default=0, metavar="R",
+                   help="also time the default CLI job R times each way (see above)")
     p.add_argument("--json", metavar="FILE")
     args = p.parse_args(argv)
     import jax
@@ -82,8 +111,20 @@ def main(argv=None) -> dict:
               f"{row['total_s']:6.2f} s {row['per_fitness']:9.2f}x")
     ratio = cases["run"]["total_s"] / cases["run_resumed"]["total_s"]
     print(f"run / run_resumed: {ratio:.2f}")
-    return finish({"cases": cases, "run_over_resumed": ratio, "generations": args.generations},
-                  args.json)
+    result = {"cases": cases, "run_over_resumed": ratio, "generations": args.generations}
+    if args.cli:
+        result["cli"] = rows = cli_wall(args.cli)
+        print(f"\n{'default job, programs':22s} {'process (each run)':>28s} "
+              f"{'search wall':>22s}  fitness")
+        for name, row in rows.items():
+            print(f"{name.replace('_', ' '):22s} "
+                  f"{' / '.join(f'{t:.1f}' for t in row['process_s']):>26s} s "
+                  f"{' / '.join(f'{t:.1f}' for t in row['search_wall_s']):>20s} s  "
+                  f"{sorted(set(row['fitness']))}")
+        a, b = (min(rows[n]["process_s"]) for n in ("one_by_one", "side_by_side"))
+        result["cli_best_ratio"] = a / b
+        print(f"best process time, one by one / side by side: {a / b:.2f}")
+    return finish(result, args.json)
 
 
 if __name__ == "__main__":

@@ -818,6 +818,20 @@ class GeneticSearch:
             raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
         return self._run(key, int(num_generations), state, args)
 
+    def compile_run(self, key: Array, num_generations: int, *args,
+                    state: EvolutionState | None = None) -> Callable:
+        """:meth:`run`'s program compiled ahead of time, as ``f(key, state, *args) ->
+        RunResult`` (``state`` ``None`` where it was compiled without one).
+
+        The arguments fix only shapes and dtypes (``jax.ShapeDtypeStruct`` leaves will do,
+        ``state``'s too), so the program can be compiled in another thread, while this one
+        computes (XLA compiles with Python's GIL released); its results are :meth:`run`'s.
+        """
+        if not isinstance(num_generations, (int, np.integer)) or num_generations < 0:
+            raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
+        compiled = self._run.lower(key, int(num_generations), state, args).compile()
+        return lambda key, state, *args: compiled(key, state, args)
+
     def best_index(self, best_fitness: Array, best_feasible: Array) -> Array:
         """Index (along the last axis) of the best of a batch of searches.
 

@@ -10,13 +10,16 @@ checkpoint is left in ``--out`` or ``./jaxgrasp-interrupted`` with the command t
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
+import functools
 import json
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 from jaxgrasp.config import (
     OBJECTIVES,
@@ -73,6 +76,9 @@ def parser() -> argparse.ArgumentParser:
     bar.add_argument("--progress", action="store_true", default=None,
                      help="show a progress bar (default: when stderr is a terminal)")
     bar.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--compile-threads", type=int, metavar="N", default=default_compile_threads(),
+                   help="threads that compile the programs ahead, side by side (default 3, "
+                   "2 on a machine of 2 cores or fewer; 0: each when first needed)")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache-dir", metavar="DIR",
                        help="persistent XLA compilation cache (default $JAXGRASP_CACHE_DIR, else "
@@ -80,6 +86,11 @@ def parser() -> argparse.ArgumentParser:
     cache.add_argument("--no-cache", action="store_true",
                        help="compile everything afresh, write no cache")
     return p
+
+
+def default_compile_threads() -> int:
+    """3 (the report and the search's initialisation and loop at once), 2 on <= 2 cores."""
+    return 3 if (os.cpu_count() or 1) > 2 else 2
 
 
 def default_cache_dir() -> str:
@@ -346,13 +357,55 @@ class _StopOnInterrupt:
             self._previous = None
 
 
+def compile_ahead(pool, lower, *args, lowered: bool = True, **kwargs) -> Callable:
+    """A getter of the program that ``lower(*args, **kwargs)`` lowers (``lowered``) or
+    compiles, compiled: from now on in a thread of ``pool`` (a ``ThreadPoolExecutor``), or at
+    the first call where ``pool`` is None. XLA compiles with Python's GIL released, so the
+    CLI's programs compile side by side, and the report's while the search runs (on the
+    2-core CPU the default job's whole process took a fifth less time, benchmarks/RESULTS.md)."""
+    def compile_():
+        program = lower(*args, **kwargs)
+        return program.compile() if lowered else program
+
+    if pool is None:
+        return functools.cache(compile_)
+    return pool.submit(compile_).result
+
+
+def search_keys(cfg: RunConfig):
+    """``(key, init key)`` of the single search (``restarts`` 1): ``key(seed)`` and the
+    initialisation key ``run`` derives from it."""
+    import jax
+
+    key = jax.random.key(cfg.search.seed)
+    return key, jax.random.split(key)[0]
+
+
+def search_programs(cfg: RunConfig, search, box, state=None, pool=None) -> tuple:
+    """The compiled programs of the single search's loop: ``(init, {chunk length: run})``,
+    getters (:func:`compile_ahead`, compiled in ``pool`` if given); ``init`` is None when
+    the loop starts from ``state``. Every chunk length the loop will run gets one (at most
+    two: the chunk and a remainder)."""
+    import jax
+
+    s = cfg.search
+    key, init_key = search_keys(cfg)
+    init = None if state is not None else compile_ahead(pool, search.init.lower, init_key, box)
+    shapes = state if state is not None else jax.eval_shape(search.init, init_key, box)
+    first = 0 if state is None else int(state.generation)
+    lengths = {min(s.chunk, s.generations - d) for d in range(first, s.generations, s.chunk)}
+    return init, {n: compile_ahead(pool, search.compile_run, key, n, box, state=shapes,
+                                   lowered=False) for n in lengths}
+
+
 def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progress=False,
-                checkpoint_dir=None, wall_before=0.0):
+                checkpoint_dir=None, wall_before=0.0, programs=None):
     """Run the GA in chunks of ``cfg.search.chunk`` generations (results do not depend on it).
 
     With ``restarts`` K > 1 the K searches (keys :func:`restart_keys`) advance together, each
     chunk one ``run_batch`` call continuing the batched state; the history then holds, per
-    generation, a row of K values.
+    generation, a row of K values. ``programs``: a single search's
+    :func:`search_programs` (default: compiled as they are needed).
 
     Returns ``(state, history dict, wall seconds, interrupted)``.
     """
@@ -365,12 +418,13 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
     history = history or {"best": [], "mean": [], "feasible_fraction": []}
     t0 = time.perf_counter()
     if s.restarts == 1:
-        key = jax.random.key(s.seed)
+        key, init_key = search_keys(cfg)
+        init, chunks = programs or search_programs(cfg, search, box, state)
         if state is None:
-            state = search.init(jax.random.split(key)[0], box)  # the same key run() would use
+            state = init()(init_key, box)
 
         def advance(state, n):
-            return search.run(key, n, box, state=state)
+            return chunks[n]()(key, state, box)
 
         def best(state):
             return float(state.best_fitness)
@@ -412,13 +466,25 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
     return state, history, wall_before + time.perf_counter() - t0, interrupted
 
 
+def report_program(problem, search, box, pool=None) -> Callable:
+    """A getter of the compiled ``(q, box) -> report_values(problem, q, box)`` for ``search``'s
+    genomes (:func:`compile_ahead`: in a thread of ``pool`` from now on, if given)."""
+    import jax
+
+    genome = jax.tree_util.tree_map(  # the engine's genomes: the bounds' structure, float32
+        lambda a: jax.ShapeDtypeStruct(jax.numpy.shape(a), jax.numpy.float32), search.lower)
+    return compile_ahead(pool, jax.jit(lambda q, box: report_values(problem, q, box)).lower,
+                         genome, box)
+
+
 def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
-           restarts=None) -> dict:
+           restarts=None, program: Callable | None = None) -> dict:
     """The result.json dict of the best grasp in ``state`` (one search).
 
     ``restarts``: for ``restarts`` K > 1, the batched state of all K searches (``state`` and
     ``history`` are then the winner's); adds ``restarts``, ``best_restart`` and the
-    per-restart best fitness, and counts every restart's evaluations.
+    per-restart best fitness, and counts every restart's evaluations. ``program``: the getter
+    of :func:`report_program` (default: compiled now).
     """
     import jax
     import numpy as np
@@ -426,7 +492,7 @@ def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
     import jaxgrasp
 
     q = search.genome(state.best_genome)
-    ev, quality = jax.jit(lambda q, box: report_values(problem, q, box))(q, box)
+    ev, quality = (program or report_program(problem, search, box))()(q, box)
     kin = ev["kinematics"]
     comps = {k: float(v) for k, v in ev["components"].items()}
     weights = dict(problem.weights)
@@ -569,15 +635,33 @@ def main(argv=None) -> int:
         else:
             cfg, state, history, wall = config_from_args(args), None, None, 0.0
             out = args.out
+        if args.compile_threads < 0:
+            raise ConfigError(f"compile-threads must be >= 0, got {args.compile_threads}")
         use_compilation_cache(None if args.no_cache else args.cache_dir or default_cache_dir())
         problem, box, search = build(cfg)
     except ConfigError as e:
         print(f"jaxgrasp.run: error: {e}", file=sys.stderr)
         return 2
     progress = sys.stderr.isatty() if args.progress is None else args.progress
+    if not args.compile_threads:
+        return _search_and_report(args, cfg, problem, box, search, state, history, wall, out,
+                                  progress, None)
+    # The programs compile side by side, the longest (the report's) first: on 2 cores it then
+    # compiles beside the search's programs and their run (benchmarks/RESULTS.md)
+    with concurrent.futures.ThreadPoolExecutor(args.compile_threads,
+                                               thread_name_prefix="jaxgrasp-jit") as pool:
+        return _search_and_report(args, cfg, problem, box, search, state, history, wall, out,
+                                  progress, pool)
+
+
+def _search_and_report(args, cfg, problem, box, search, state, history, wall, out, progress,
+                       pool) -> int:
+    program = report_program(problem, search, box, pool)
+    programs = (search_programs(cfg, search, box, state, pool) if cfg.search.restarts == 1
+                else None)
     state, history, wall, interrupted = search_loop(
         cfg, search, box, state=state, history=history, progress=progress,
-        checkpoint_dir=out, wall_before=wall)
+        checkpoint_dir=out, wall_before=wall, programs=programs)
     if interrupted:
         where = out or INTERRUPT_DIR
         save_checkpoint(where, cfg, state, history, wall)
@@ -592,7 +676,8 @@ def main(argv=None) -> int:
             w, held = physics_pick(problem.hand, box, search, state)
         state = restart_state(state, w)
         history = restart_history(history, w, cfg.search.restarts)
-    result = report(cfg, problem, box, search, state, history, wall, restarts=restarts)
+    result = report(cfg, problem, box, search, state, history, wall, restarts=restarts,
+                    program=program)
     if held is not None:
         result.update(pick="physics", best_restart=w, restart_physics_success=held)
     if args.validate:

@@ -1,5 +1,6 @@
 """Tests of the evolution engine (jaxgrasp.evolve) on toy fitness functions."""
 
+import concurrent.futures
 import os
 import subprocess
 import sys
@@ -311,6 +312,16 @@ def test_chunked_run_equals_single_run(search, tmp_path):
     np.testing.assert_array_equal(
         np.concatenate([part.history.best, resumed.history.best]), whole.history.best)
     assert not os.path.exists(str(path) + ".tmp")
+    # compiled ahead of time from shapes alone, in other threads: run's programs
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        fresh = pool.submit(search.compile_run, key, 25)
+        rest = pool.submit(search.compile_run, key, 35,
+                           state=jax.eval_shape(lambda: search.run(key, 25).state))
+        ahead = fresh.result()(key, None)
+        assert tree_equal(ahead.state, part.state)
+        assert tree_equal(rest.result()(key, ahead.state).state, whole.state)
+    with pytest.raises(ValueError, match="num_generations"):
+        search.compile_run(key, -1)
 
 
 @pytest.mark.parametrize("unroll", [2, 4])

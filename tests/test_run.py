@@ -79,9 +79,13 @@ def test_summary_is_printed(small_run_and_stdout):
 
 
 def test_same_seed_same_angles_and_chunking_does_not_matter(tmp_path, small_run):
+    """Neither the chunk (7: a remainder of 5) nor compiling the programs one after another
+    instead of side by side in threads changes the result."""
     out = tmp_path / "again"
-    assert cli.main([*SMALL, "--chunk", "7", "--out", str(out), "--no-plots"]) == 0
+    assert cli.main([*SMALL, "--chunk", "7", "--compile-threads", "0", "--out", str(out),
+                     "--no-plots"]) == 0
     assert result_of(out)["joint_angles"] == result_of(small_run)["joint_angles"]
+    assert result_of(out)["fitness"] == result_of(small_run)["fitness"]
     other = tmp_path / "seed1"
     assert cli.main([*SMALL, "--seed", "1", "--out", str(other), "--no-plots"]) == 0
     assert result_of(other)["joint_angles"] != result_of(small_run)["joint_angles"]
@@ -133,6 +137,7 @@ seed = 3
     (["--generations", "-5"], "generations must be >= 0"),
     (["--hand", "shadow"], "hand must be one of"),
     (["--bogus"], "unrecognized arguments"),
+    (["--compile-threads", "-1"], "compile-threads must be >= 0, got -1"),
     (["--resume", "/nonexistent"], "no checkpoint"),
     (["--restarts", "0"], "restarts must be >= 1, got 0"),
     (["--restarts", "-3"], "restarts must be >= 1, got -3"),
@@ -169,21 +174,25 @@ def test_bad_toml_is_one_clear_line(tmp_path, text, message, capsys):
 
 def test_interrupt_leaves_checkpoint_and_resume_equals_uninterrupted(tmp_path, monkeypatch,
                                                                      capsys, small_run):
-    original = GeneticSearch.run
+    original = GeneticSearch.compile_run
     calls = {"n": 0}
 
-    def flaky(self, *a, **kw):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return original(self, *a, **kw)
+    def flaky(self, *a, **kw):  # the second chunk is interrupted
+        program = original(self, *a, **kw)
 
-    monkeypatch.setattr(GeneticSearch, "run", flaky)
+        def run(*args):
+            calls["n"] += 1
+            if calls["n"] == 2:
+                raise KeyboardInterrupt
+            return program(*args)
+        return run
+
+    monkeypatch.setattr(GeneticSearch, "compile_run", flaky)
     out = tmp_path / "interrupted"
     code, _, err = run_cli([*SMALL, "--out", str(out)], capsys)
     assert code == 130 and f"--resume {out}" in err
     assert (out / "checkpoint.npz").exists() and not (out / "result.json").exists()
-    monkeypatch.setattr(GeneticSearch, "run", original)
+    monkeypatch.setattr(GeneticSearch, "compile_run", original)
     code, _, _ = run_cli(["--resume", str(out), "--no-progress"], capsys)
     assert code == 0
     resumed, whole = result_of(out), result_of(small_run)
