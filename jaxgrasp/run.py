@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import csv
 import functools
 import json
@@ -357,19 +358,13 @@ class _StopOnInterrupt:
             self._previous = None
 
 
-def compile_ahead(pool, lower, *args, lowered: bool = True, **kwargs) -> Callable:
-    """A getter of the program that ``lower(*args, **kwargs)`` lowers (``lowered``) or
-    compiles, compiled: from now on in a thread of ``pool`` (a ``ThreadPoolExecutor``), or at
-    the first call where ``pool`` is None. XLA compiles with Python's GIL released, so the
-    CLI's programs compile side by side, and the report's while the search runs (on the
-    2-core CPU the default job's whole process took a fifth less time, benchmarks/RESULTS.md)."""
-    def compile_():
-        program = lower(*args, **kwargs)
-        return program.compile() if lowered else program
-
-    if pool is None:
-        return functools.cache(compile_)
-    return pool.submit(compile_).result
+def compile_ahead(pool, make: Callable[[], Callable]) -> Callable[[], Callable]:
+    """A getter of the program that ``make()`` compiles: compiled from now on in a thread of
+    ``pool`` (a ``ThreadPoolExecutor``), or at the first call where ``pool`` is None. XLA
+    compiles with Python's GIL released, so the CLI's programs compile side by side, and the
+    report's while the search runs (on the 2-core CPU the default job's whole process took a
+    fifth less time, benchmarks/RESULTS.md)."""
+    return functools.cache(make) if pool is None else pool.submit(make).result
 
 
 def search_keys(cfg: RunConfig):
@@ -390,12 +385,13 @@ def search_programs(cfg: RunConfig, search, box, state=None, pool=None) -> tuple
 
     s = cfg.search
     key, init_key = search_keys(cfg)
-    init = None if state is not None else compile_ahead(pool, search.init.lower, init_key, box)
+    init = None if state is not None else compile_ahead(
+        pool, lambda: search.init.lower(init_key, box).compile())
     shapes = state if state is not None else jax.eval_shape(search.init, init_key, box)
     first = 0 if state is None else int(state.generation)
     lengths = {min(s.chunk, s.generations - d) for d in range(first, s.generations, s.chunk)}
-    return init, {n: compile_ahead(pool, search.compile_run, key, n, box, state=shapes,
-                                   lowered=False) for n in lengths}
+    return init, {n: compile_ahead(pool, functools.partial(search.compile_run, key, n, box,
+                                                           state=shapes)) for n in lengths}
 
 
 def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progress=False,
@@ -473,8 +469,8 @@ def report_program(problem, search, box, pool=None) -> Callable:
 
     genome = jax.tree_util.tree_map(  # the engine's genomes: the bounds' structure, float32
         lambda a: jax.ShapeDtypeStruct(jax.numpy.shape(a), jax.numpy.float32), search.lower)
-    return compile_ahead(pool, jax.jit(lambda q, box: report_values(problem, q, box)).lower,
-                         genome, box)
+    program = jax.jit(lambda q, box: report_values(problem, q, box))
+    return compile_ahead(pool, lambda: program.lower(genome, box).compile())
 
 
 def report(cfg: RunConfig, problem, box, search, state, history, wall: float,
@@ -643,59 +639,52 @@ def main(argv=None) -> int:
         print(f"jaxgrasp.run: error: {e}", file=sys.stderr)
         return 2
     progress = sys.stderr.isatty() if args.progress is None else args.progress
-    if not args.compile_threads:
-        return _search_and_report(args, cfg, problem, box, search, state, history, wall, out,
-                                  progress, None)
     # The programs compile side by side, the longest (the report's) first: on 2 cores it then
     # compiles beside the search's programs and their run (benchmarks/RESULTS.md)
-    with concurrent.futures.ThreadPoolExecutor(args.compile_threads,
-                                               thread_name_prefix="jaxgrasp-jit") as pool:
-        return _search_and_report(args, cfg, problem, box, search, state, history, wall, out,
-                                  progress, pool)
+    threads = args.compile_threads
+    with (concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="jaxgrasp-jit")
+          if threads else contextlib.nullcontext()) as pool:
+        program = report_program(problem, search, box, pool)
+        programs = (search_programs(cfg, search, box, state, pool)
+                    if cfg.search.restarts == 1 else None)
+        state, history, wall, interrupted = search_loop(
+            cfg, search, box, state=state, history=history, progress=progress,
+            checkpoint_dir=out, wall_before=wall, programs=programs)
+        if interrupted:
+            where = out or INTERRUPT_DIR
+            save_checkpoint(where, cfg, state, history, wall)
+            print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
+                  f"checkpoint in {where}/. Resume with: python -m jaxgrasp.run --resume {where}",
+                  file=sys.stderr)
+            return 130
+        restarts, held = None, None
+        if cfg.search.restarts > 1:  # report, plot and write the winning restart
+            restarts, w = state, best_restart(search, state)
+            if cfg.search.pick == "physics":
+                w, held = physics_pick(problem.hand, box, search, state)
+            state = restart_state(state, w)
+            history = restart_history(history, w, cfg.search.restarts)
+        result = report(cfg, problem, box, search, state, history, wall, restarts=restarts,
+                        program=program)
+        if held is not None:
+            result.update(pick="physics", best_restart=w, restart_physics_success=held)
+        if args.validate:
+            from jaxgrasp.validate import validate_result
 
-
-def _search_and_report(args, cfg, problem, box, search, state, history, wall, out, progress,
-                       pool) -> int:
-    program = report_program(problem, search, box, pool)
-    programs = (search_programs(cfg, search, box, state, pool) if cfg.search.restarts == 1
-                else None)
-    state, history, wall, interrupted = search_loop(
-        cfg, search, box, state=state, history=history, progress=progress,
-        checkpoint_dir=out, wall_before=wall, programs=programs)
-    if interrupted:
-        where = out or INTERRUPT_DIR
-        save_checkpoint(where, cfg, state, history, wall)
-        print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
-              f"checkpoint in {where}/. Resume with: python -m jaxgrasp.run --resume {where}",
-              file=sys.stderr)
-        return 130
-    restarts, held = None, None
-    if cfg.search.restarts > 1:  # report, plot and write the winning restart
-        restarts, w = state, best_restart(search, state)
-        if cfg.search.pick == "physics":
-            w, held = physics_pick(problem.hand, box, search, state)
-        state = restart_state(state, w)
-        history = restart_history(history, w, cfg.search.restarts)
-    result = report(cfg, problem, box, search, state, history, wall, restarts=restarts,
-                    program=program)
-    if held is not None:
-        result.update(pick="physics", best_restart=w, restart_physics_success=held)
-    if args.validate:
-        from jaxgrasp.validate import validate_result
-
-        result["validation"] = validate_result(result)
-    print(summary(result))
-    if args.validate:
-        v = result["validation"]
-        print(f"  physics: {'HELD' if v['success'] else 'FAILED'} "
-              f"({sum(d['passed'] for d in v['directions'].values())}/6 directions, "
-              f"{v['fingers_in_contact']} fingers in contact, max penetration "
-              f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm)")
-    if out:
-        write_outputs(out, result, history, problem, box, search, state, plots=not args.no_plots)
-        print(f"  wrote {out}/result.json, history.csv"
-              f"{'' if args.no_plots else ', grasp.png, convergence.png'}")
-    return 0
+            result["validation"] = validate_result(result)
+        print(summary(result))
+        if args.validate:
+            v = result["validation"]
+            print(f"  physics: {'HELD' if v['success'] else 'FAILED'} "
+                  f"({sum(d['passed'] for d in v['directions'].values())}/6 directions, "
+                  f"{v['fingers_in_contact']} fingers in contact, max penetration "
+                  f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm)")
+        if out:
+            write_outputs(out, result, history, problem, box, search, state,
+                          plots=not args.no_plots)
+            print(f"  wrote {out}/result.json, history.csv"
+                  f"{'' if args.no_plots else ', grasp.png, convergence.png'}")
+        return 0
 
 
 if __name__ == "__main__":
