@@ -404,6 +404,12 @@ def _refill_sources(ok: Array) -> tuple[Array, Array]:
     return jnp.where(ok | (count == 0), jnp.arange(ok.shape[0], dtype=jnp.int32), src), count
 
 
+def _generations(num_generations) -> int:
+    if not isinstance(num_generations, (int, np.integer)) or num_generations < 0:
+        raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
+    return int(num_generations)
+
+
 class GeneticSearch:
     """Tree-genome genetic search; every method is pure, jit-able and vmap-able.
 
@@ -814,9 +820,7 @@ class GeneticSearch:
         Starts from ``init(split(key)[0])``, or continues ``state`` (a resumed run gives the same
         result as an uninterrupted one with the same key).
         """
-        if not isinstance(num_generations, (int, np.integer)) or num_generations < 0:
-            raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
-        return self._run(key, int(num_generations), state, args)
+        return self._run(key, _generations(num_generations), state, args)
 
     def compile_run(self, key: Array, num_generations: int, *args,
                     state: EvolutionState | None = None) -> Callable:
@@ -827,9 +831,7 @@ class GeneticSearch:
         ``state``'s too), so the program can be compiled in another thread, while this one
         computes (XLA compiles with Python's GIL released); its results are :meth:`run`'s.
         """
-        if not isinstance(num_generations, (int, np.integer)) or num_generations < 0:
-            raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
-        compiled = self._run.lower(key, int(num_generations), state, args).compile()
+        compiled = self._run.lower(key, _generations(num_generations), state, args).compile()
         return lambda key, state, *args: compiled(key, state, args)
 
     def best_index(self, best_fitness: Array, best_feasible: Array) -> Array:
