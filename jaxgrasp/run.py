@@ -403,7 +403,8 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
     generation, a row of K values. ``programs``: a single search's
     :func:`search_programs` (default: compiled as they are needed).
 
-    Returns ``(state, history dict, wall seconds, interrupted)``.
+    Returns ``(state, history dict, wall seconds, interrupted)``; ``state`` is None if a
+    second Ctrl-C interrupted the initialisation.
     """
     import jax
     import numpy as np
@@ -416,8 +417,9 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
     if s.restarts == 1:
         key, init_key = search_keys(cfg)
         init, chunks = programs or search_programs(cfg, search, box, state)
-        if state is None:
-            state = init()(init_key, box)
+
+        def start():
+            return init()(init_key, box)
 
         def advance(state, n):
             return chunks[n]()(key, state, box)
@@ -426,9 +428,10 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
             return float(state.best_fitness)
     else:
         keys = restart_keys(s.seed, s.restarts)
-        if state is None:  # each restart's init key is the one run() would use
+
+        def start():  # each restart's init key is the one run() would use
             init_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
-            state = jax.vmap(search.init, in_axes=(0, None))(init_keys, box)
+            return jax.vmap(search.init, in_axes=(0, None))(init_keys, box)
 
         def advance(state, n):
             return evolve.run_batch(search, keys, box, num_generations=n, in_axes=None,
@@ -437,10 +440,12 @@ def search_loop(cfg: RunConfig, search, box, *, state=None, history=None, progre
         def best(state):
             return float(state.best_fitness[best_restart(search, state)])
     bar = _Progress(s.generations, progress)
-    done = int(np.max(state.generation))
     interrupted = False
     stop = _StopOnInterrupt()
     try:
+        if state is None:  # a first Ctrl-C now stops before the first chunk (generation 0 saved)
+            state = start()
+        done = int(np.max(state.generation))
         while done < s.generations and not stop.requested:
             n = min(s.chunk, s.generations - done)
             res = advance(state, n)
@@ -650,6 +655,10 @@ def main(argv=None) -> int:
         state, history, wall, interrupted = search_loop(
             cfg, search, box, state=state, history=history, progress=progress,
             checkpoint_dir=out, wall_before=wall, programs=programs)
+        if interrupted and state is None:
+            print("jaxgrasp.run: interrupted during the initialisation; nothing to save",
+                  file=sys.stderr)
+            return 130
         if interrupted:
             where = out or INTERRUPT_DIR
             save_checkpoint(where, cfg, state, history, wall)

@@ -202,6 +202,36 @@ def test_interrupt_leaves_checkpoint_and_resume_equals_uninterrupted(tmp_path, m
         assert len(list(csv.DictReader(f))) == 40
 
 
+def test_interrupt_during_the_initialisation(tmp_path, monkeypatch, capsys):
+    """A first Ctrl-C before the first chunk (here: already requested when the loop starts)
+    stops with generation 0 saved (resumable, as any checkpoint); a second one
+    during the initialisation stops with nothing to save, in one line."""
+    def requested(self):
+        self.requested, self._previous = True, None
+
+    with monkeypatch.context() as m:
+        m.setattr(cli._StopOnInterrupt, "__init__", requested)
+        out = tmp_path / "first"
+        code, _, err = run_cli([*SMALL, "--out", str(out)], capsys)
+    assert code == 130 and "interrupted at generation 0" in err
+    _, state, history, _ = cli.load_checkpoint(str(out))  # resumable like any other
+    assert int(state.generation) == 0 and bool(state.feasible.all()) and history["best"] == []
+
+    original = cli.search_programs
+
+    def interrupted(*args, **kwargs):
+        def init():
+            raise KeyboardInterrupt
+        return init, original(*args, **kwargs)[1]
+
+    monkeypatch.setattr(cli, "search_programs", interrupted)
+    out = tmp_path / "second"
+    code, _, err = run_cli([*SMALL, "--out", str(out)], capsys)
+    assert code == 130 and err.strip().splitlines()[-1] == (
+        "jaxgrasp.run: interrupted during the initialisation; nothing to save")
+    assert not (out / "checkpoint.npz").exists()
+
+
 def test_ctrl_c_in_a_real_process(tmp_path):
     out = tmp_path / "sigint"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
