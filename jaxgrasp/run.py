@@ -381,14 +381,13 @@ def search_programs(cfg: RunConfig, search, box, state=None, pool=None) -> tuple
     getters (:func:`compile_ahead`, compiled in ``pool`` if given); ``init`` is None when
     the loop starts from ``state``. Every chunk length the loop will run gets one (at most
     two: the chunk and a remainder)."""
-    import jax
-
     s = cfg.search
     key, init_key = search_keys(cfg)
-    init = None if state is not None else compile_ahead(
-        pool, lambda: search.init.lower(init_key, box).compile())
-    shapes = state if state is not None else jax.eval_shape(search.init, init_key, box)
-    first = 0 if state is None else int(state.generation)
+    if state is None:  # lowered here: its output shapes are the loop's input
+        lowered = search.init.lower(init_key, box)
+        init, shapes, first = compile_ahead(pool, lowered.compile), lowered.out_info, 0
+    else:
+        init, shapes, first = None, state, int(state.generation)
     lengths = {min(s.chunk, s.generations - d) for d in range(first, s.generations, s.chunk)}
     return init, {n: compile_ahead(pool, functools.partial(search.compile_run, key, n, box,
                                                            state=shapes)) for n in lengths}
@@ -655,11 +654,11 @@ def main(argv=None) -> int:
         state, history, wall, interrupted = search_loop(
             cfg, search, box, state=state, history=history, progress=progress,
             checkpoint_dir=out, wall_before=wall, programs=programs)
-        if interrupted and state is None:
-            print("jaxgrasp.run: interrupted during the initialisation; nothing to save",
-                  file=sys.stderr)
-            return 130
         if interrupted:
+            if state is None:
+                print("jaxgrasp.run: interrupted during the initialisation; nothing to save",
+                      file=sys.stderr)
+                return 130
             where = out or INTERRUPT_DIR
             save_checkpoint(where, cfg, state, history, wall)
             print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "

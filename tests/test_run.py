@@ -236,7 +236,8 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     out = tmp_path / "sigint"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        # SMALL's population and chunk: its compiled programs come from the shared cache
+        # SMALL's population and chunk (its loop still compiles anew: the mutation schedule
+        # depends on the 1e6 generations)
         [sys.executable, "-m", "jaxgrasp.run", "--population", "40", "--generations",
          "1000000", "--chunk", "20", "--no-plots", "--out", str(out)],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
