@@ -421,10 +421,15 @@ class GeneticSearch:
       lower, upper: per-gene bounds, pytrees of float arrays of the same structure, ``lower <=
         upper``, finite.
       population_size, maximize, **config: see :class:`SearchConfig`.
+      fitness_args: problem data bound to the search (a tuple, e.g. ``(box,)``): ``init``,
+        ``step``, ``run`` and ``compile_run`` called without ``args`` pass these. They travel
+        as arguments of the compiled programs, not as constants folded into them, so a search
+        with bound data and one given the same data per call run the same program.
     """
 
     def __init__(self, fitness: Callable | None, lower: PyTree, upper: PyTree,
-                 population_size: int = 400, maximize: bool = True, **config):
+                 population_size: int = 400, maximize: bool = True,
+                 fitness_args: tuple = (), **config):
         self.config = SearchConfig(population_size=population_size, maximize=maximize, **config)
         self.config.validate()
         if jax.tree_util.tree_structure(lower) != jax.tree_util.tree_structure(upper):
@@ -441,6 +446,7 @@ class GeneticSearch:
         if np.any(lo_np > hi_np):
             raise ValueError("every lower bound must be <= its upper bound")
         self.fitness = fitness
+        self.fitness_args = tuple(fitness_args)
         self.lower, self.upper = lower, upper
         self._lo, self._hi = lo_flat, hi_flat
         self._layout = _layout(lower)
@@ -454,11 +460,30 @@ class GeneticSearch:
         self.num_offspring = 2 * self.num_children if c.keep_better_sibling else self.num_children
         self._rate_np = np.asarray(self._rate)
         self._columns = self._draw_columns()
-        self.init = jax.jit(self._init)
+        self._init_jit = jax.jit(self._init)
         self.ask = jax.jit(self._ask)
         self.tell = jax.jit(self._tell)
-        self.step = jax.jit(self._step)
+        self._step_jit = jax.jit(self._step)
         self._run = jax.jit(self._run_impl, static_argnums=(1,))
+
+    def _args(self, args: tuple) -> tuple:
+        """The call's problem data, or the bound ``fitness_args`` where it passes none."""
+        return tuple(args) if args else self.fitness_args
+
+    def init(self, key: Array, *args) -> EvolutionState:
+        """The initial population (jitted): uniform draws, infeasible ones redrawn up to
+        ``init_rounds`` times; ``args`` (default ``fitness_args``) go to the fitness."""
+        return self._init_jit(key, *self._args(args))
+
+    def lower_init(self, key: Array, *args) -> jax.stages.Lowered:
+        """:meth:`init`'s program lowered for these shapes (``.compile()`` gives a program
+        called as ``f(key, *args)`` with every argument given; ``.out_info`` the state's
+        shapes), so that it can be compiled ahead of time, in another thread."""
+        return self._init_jit.lower(key, *self._args(args))
+
+    def step(self, key: Array, state: EvolutionState, *args) -> EvolutionState:
+        """One generation (jitted), as :meth:`run`'s loop computes it."""
+        return self._step_jit(key, state, *self._args(args))
 
     # -- helpers -----------------------------------------------------------------------------
     def _per_gene(self, value, default, name) -> Array:
@@ -820,7 +845,7 @@ class GeneticSearch:
         Starts from ``init(split(key)[0])``, or continues ``state`` (a resumed run gives the same
         result as an uninterrupted one with the same key).
         """
-        return self._run(key, _generations(num_generations), state, args)
+        return self._run(key, _generations(num_generations), state, self._args(args))
 
     def compile_run(self, key: Array, num_generations: int, *args,
                     state: EvolutionState | None = None) -> Callable:
@@ -831,8 +856,9 @@ class GeneticSearch:
         ``state``'s too), so the program can be compiled in another thread, while this one
         computes (XLA compiles with Python's GIL released); its results are :meth:`run`'s.
         """
-        compiled = self._run.lower(key, _generations(num_generations), state, args).compile()
-        return lambda key, state, *args: compiled(key, state, args)
+        compiled = self._run.lower(key, _generations(num_generations), state,
+                                   self._args(args)).compile()
+        return lambda key, state, *args: compiled(key, state, self._args(args))
 
     def best_index(self, best_fitness: Array, best_feasible: Array) -> Array:
         """Index (along the last axis) of the best of a batch of searches.

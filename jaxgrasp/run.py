@@ -384,7 +384,7 @@ def search_programs(cfg: RunConfig, search, box, state=None, pool=None) -> tuple
     s = cfg.search
     key, init_key = search_keys(cfg)
     if state is None:  # lowered here: its output shapes are the loop's input
-        lowered = search.init.lower(init_key, box)
+        lowered = search.lower_init(init_key, box)
         init, shapes, first = compile_ahead(pool, lowered.compile), lowered.out_info, 0
     else:
         init, shapes, first = None, state, int(state.generation)

@@ -605,3 +605,19 @@ def test_auto_chunk_size(backend, per_device, expect):
     got = auto_chunk_size(s, per_device, backend=backend)
     assert got == expect
     assert -(-per_device // got) * got - per_device < -(-per_device // got)  # padding < chunks
+
+
+def test_bound_fitness_args_equal_passed_args():
+    """Data bound with ``fitness_args`` gives the run, init and step of the same data passed
+    per call (it is an argument of the same compiled programs)."""
+    bound = GeneticSearch(shifted_sphere, LO, HI, population_size=32, fitness_args=(TARGET,))
+    plain = GeneticSearch(shifted_sphere, LO, HI, population_size=32)
+    key = jax.random.key(3)
+    assert_same_run(bound.run(key, 15), plain.run(key, 15, TARGET))
+    assert tree_equal(bound.init(key), plain.init(key, TARGET))
+    state = plain.init(key, TARGET)
+    assert tree_equal(bound.step(key, state), plain.step(key, state, TARGET))
+    other = TARGET + 1.0  # a call's own data wins over the bound data
+    assert_same_run(bound.run(key, 5, other), plain.run(key, 5, other))
+    lowered = bound.lower_init(key)
+    assert tree_equal(lowered.compile()(key, TARGET), plain.init(key, TARGET))
