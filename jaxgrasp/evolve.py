@@ -6,43 +6,49 @@ Fernandez & Walker (section 3.1): the root (the hand) has ``groups`` children (t
 chain of ``nodes`` (the joints), proximal first. Leaves of any other rank (a wrist pose, say) are
 extra genes hanging from the root; subtree crossover swaps each such leaf whole.
 
-One generation (``step``):
+One generation (``step``), each stage one operator function of this module:
 
-1. *Selection*: ``2 P`` parents by tournament (size ``tournament_size``) among the current
-   population, ``P = population_size - num_elites``: the best of ``tournament_size`` random members
-   (drawn with replacement; the first drawn wins ties).
-2. *Crossover* (paper 3.3): with probability ``crossover_rate`` a pair of parents exchanges, in
-   ``crossover_groups`` randomly chosen groups of every tree leaf, one random node and every node
-   distal to it (``"subtree"``); or every gene with probability 1/2 (``"uniform"``).
-3. *Mutation* (paper 3.2): each gene mutates with probability ``mutation_rate`` (scalar or a pytree
-   like the bounds); it gets a fresh uniform draw in its bounds (``"uniform"``) or a Gaussian
-   step of ``mutation_scale`` times its bound range (``"gaussian"``); the scale may be an
-   ``optax`` schedule of the generation number. Genes are then brought back into bounds
-   (``"reflect"`` or ``"clip"``).
+1. *Selection* (:func:`_tournament`): ``2 P`` parents by tournament (size ``tournament_size``)
+   among the current population, ``P = population_size - num_elites``: the best of
+   ``tournament_size`` random members (drawn with replacement; the first drawn wins ties).
+2. *Crossover* (paper 3.3; :func:`_subtree_mask`, :func:`_crossover`): with probability
+   ``crossover_rate`` a pair of parents exchanges, in ``crossover_groups`` randomly chosen groups
+   of every tree leaf, one random node and every node distal to it (``"subtree"``); or every
+   gene with probability 1/2 (``"uniform"``).
+3. *Mutation* (paper 3.2; :func:`_mutate`, :func:`_into_bounds`): each gene mutates with
+   probability ``mutation_rate`` (scalar or a pytree like the bounds); it gets a fresh uniform
+   draw in its bounds (``"uniform"``) or a Gaussian step of ``mutation_scale`` times its bound
+   range (``"gaussian"``); the scale may be an ``optax`` schedule of the generation number.
+   Genes are then brought back into bounds (``"reflect"`` or ``"clip"``).
 4. *Evaluation*: the ``2 P`` offspring are evaluated in one vmapped call. With
    ``keep_better_sibling`` (the paper's "the program rejects the worse tree") the better child of
-   each pair survives; without it only the first child of each pair is made and kept.
-5. *Survival*: the ``num_elites`` best of the old population, unchanged, plus the ``P`` surviving
-   children form the new population, sorted best first. Infeasible genomes (``feasible`` false, or a
-   NaN fitness) are "deleted from the population" (paper section 5): their slots are refilled with
-   copies of the feasible ones, spread evenly over the ranking, so they never survive or breed. If
-   no genome at all is feasible, the population is kept as it is.
+   each pair survives (:func:`_better_siblings`); without it only the first child of each pair
+   is made and kept.
+5. *Survival* (:func:`_with_elites`, :func:`_refill`): the ``num_elites`` best of the old
+   population, unchanged, plus the ``P`` surviving children form the new population. Infeasible
+   genomes (``feasible`` false, or a NaN fitness) are "deleted from the population" (paper
+   section 5): their slots are refilled with copies of the feasible ones, taken in turn, so they
+   never survive or breed. If no genome at all is feasible, the population is kept as it is.
 
 The initial population is drawn uniformly in the bounds; infeasible draws are redrawn up to
-``init_rounds`` times. The rounds run in the generation loop (one compiled copy of the fitness
-for a whole run: the compile time of a grasp search fell by a third to two fifths); each
-evaluates ``max(population_size, offspring)`` draws, of which the first ``population_size``
-are used.
+``init_rounds`` times. The rounds run in the generation loop, so that a whole run compiles one
+copy of the fitness; each evaluates ``max(population_size, offspring)`` draws, of which the
+first ``population_size`` are used.
 
 Randomness: ``step(key, ...)`` takes two threefry words of ``key`` as the seed of a counter-based
 hash (lowbias32) and draws every number of the generation from it, as one array. ``run`` uses
 ``fold_in(key, generation)`` as generation ``generation``'s key (the keys are made before the
 loop), so a run split into chunks, or resumed from a checkpoint, gives the same result as one
 uninterrupted run, and the same as calling ``step`` with those keys.
+
+The operators are written around the way XLA compiles them; every such choice is a helper of
+the section "XLA workarounds" below and is explained there, once.
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
 import os
 from collections.abc import Callable
@@ -69,6 +75,7 @@ Array = jax.Array
 PyTree = Any
 
 
+# == Public types =================================================================================
 class EvolutionState(NamedTuple):
     """The search state: a pytree of arrays, ``N = population_size``, ``D`` genes in all.
 
@@ -121,9 +128,9 @@ class SearchConfig:
     bounds: str = "reflect"  # "reflect" | "clip"
     init_rounds: int = 10
     # generations per iteration of the compiled loop (lax.scan's unroll); the same search up
-    # to float32 rounding of the fitness (XLA may fuse an unrolled body differently). 8 cut
-    # the paper run on an H200 from 0.188 to 0.155 s at 3.5x the compile time
-    # (benchmarks/RESULTS.md): worth it only for a search compiled once and called often.
+    # to float32 rounding of the fitness (XLA may fuse an unrolled body differently). It trades
+    # compile time for run time (benchmarks/RESULTS.md): worth it only for a search compiled
+    # once and called often.
     unroll: int = 1
 
     def validate(self) -> None:
@@ -152,86 +159,169 @@ class SearchConfig:
         need(isinstance(self.unroll, int) and self.unroll >= 1,
              f"unroll must be an integer >= 1, got {self.unroll!r}")
 
+# == XLA workarounds ==============================================================================
+# Each helper of this section computes what its plain form would (the tests compare the forms);
+# it exists because of how XLA compiles the plain form, and is explained here, once. Three facts
+# of XLA motivate them:
+#
+# * XLA:CPU fusion recomputes. XLA fuses cheap producers into every consumer, and inside a fused
+#   loop it recomputes a value for every element of the consumer that reads it: the generation's
+#   hash words for every gene, a tournament or a crossover mask for every gene of the pair, the
+#   mutated offspring again when the surviving siblings are picked, the fitness rules in every
+#   selection that reads ``feasible``. A value that ends in a reduction is never fused into its
+#   consumers, so it is computed once (:func:`_materialize`).
+# * Some operations are slow on XLA:CPU: sort (nothing here sorts: :func:`_top_index_list`,
+#   :func:`_rank_by_comparison`, the refill compaction) and a float remainder (a libm call per
+#   element: :func:`_floor_mod`). A genome's small axes as the arrays' minor dimension vectorise
+#   poorly (:func:`_vmap_population_last`).
+# * On a GPU, recomputation inside a kernel is nearly free and every extra kernel costs a launch,
+#   so there the fused forms are cheaper: :func:`_platform_dependent` picks each helper's form by
+#   platform, and the two forms give the same numbers.
 
-class _Layout(NamedTuple):
-    """Static description of the flat genome: which genes belong to which subtree."""
-
-    size: int
-    leaves: tuple  # ((groups, nodes), ...) in flat order; (0, size) for a leaf of rank != 2
-
-
-def _layout(lower: PyTree) -> _Layout:
-    leaves = []
-    for leaf in jax.tree_util.tree_leaves(lower):
-        leaf = np.asarray(leaf)
-        leaves.append(tuple(leaf.shape) if leaf.ndim == 2 else (0, leaf.size))
-    return _Layout(sum(g * n if g else n for g, n in leaves), tuple(leaves))
-
-
-def _hash(x: Array) -> Array:
-    """lowbias32 (C. Wellons, 2018): a fast, well-mixing bijection of uint32."""
-    x = x ^ (x >> 16)
-    x = x * jnp.uint32(0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = x * jnp.uint32(0x846CA68B)
-    return x ^ (x >> 16)
+_FORMS: contextvars.ContextVar[str | None] = contextvars.ContextVar("jaxgrasp_evolve_forms",
+                                                                    default=None)
 
 
-def _seed(key: Array) -> Array:
-    """uint32[2]: two threefry words of ``key`` that seed the counter-based hash."""
-    return jax.random.bits(key, (2,), jnp.uint32)
+@contextlib.contextmanager
+def _platform_forms(platform: str):
+    """For tests: inside the block, programs traced use the ``"cpu"`` or the other platforms'
+    (``"default"``) form of every platform-dependent helper, on any device."""
+    if platform not in ("cpu", "default"):
+        raise ValueError(f"platform must be 'cpu' or 'default', got {platform!r}")
+    token = _FORMS.set(platform)
+    try:
+        yield
+    finally:
+        _FORMS.reset(token)
 
 
-def _hash_bits(seed: Array, shape: tuple) -> Array:
-    """uint32 random bits of ``shape``: the counter ``0, 1, ...`` hashed under ``seed [2]``."""
-    counter = jnp.arange(int(np.prod(shape)), dtype=jnp.uint32).reshape(shape)
-    return _hash(_hash(counter * jnp.uint32(0x9E3779B9) + seed[0]) ^ seed[1])
+def _platform_dependent(*args, cpu: Callable, default: Callable):
+    """``cpu(*args)`` on a CPU device, ``default(*args)`` elsewhere (``lax.platform_dependent``;
+    :func:`_platform_forms` fixes the choice for tests)."""
+    forced = _FORMS.get()
+    if forced is not None:
+        return (cpu if forced == "cpu" else default)(*args)
+    return jax.lax.platform_dependent(*args, cpu=cpu, default=default)
 
 
-def _bits(key: Array, shape: tuple) -> Array:
-    """uint32 random bits: two threefry words seed a counter-based hash.
-
-    Generating every draw of a generation with threefry cost more than the whole grasp fitness on
-    a 2-core CPU; the GA operators need well-mixed, not cryptographic, numbers.
-    """
-    return _hash_bits(_seed(key), shape)
-
-
-def _to_uniform(bits: Array) -> Array:
-    """float32 uniform on [0, 1), 24-bit resolution, from uint32 bits."""
-    return (bits >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+def _materialize(x: Array) -> Array:
+    """``x``, computed once into memory: a max over ``x`` and its type's lowest value (a
+    reduction, which XLA never fuses into the consumers of ``x``)."""
+    if x.dtype == jnp.bool_:
+        low = False
+    elif jnp.issubdtype(x.dtype, jnp.floating):
+        low = -jnp.inf
+    else:
+        low = jnp.iinfo(x.dtype).min
+    return jnp.max(jnp.stack([x, jnp.full_like(x, low)]), axis=0)
 
 
-def _below(bits: Array, p) -> Array:
-    """``_to_uniform(bits) < p`` for a constant probability ``p`` (scalar or array), in integers."""
-    threshold = np.ceil(np.clip(np.asarray(p, np.float64), 0.0, 1.0) * 2.0**24)
-    return (bits >> 8) < jnp.asarray(threshold.astype(np.uint32))
+def _materialize_on_cpu(x: Array) -> Array:
+    """``x``; on the CPU computed once into memory (:func:`_materialize`), elsewhere fused."""
+    return _platform_dependent(x, cpu=_materialize, default=lambda x: x)
 
 
-def _uniform(key: Array, shape: tuple) -> Array:
-    """float32 uniform on [0, 1), 24-bit resolution."""
-    return _to_uniform(_bits(key, shape))
+def _stored_once(values: tuple) -> tuple:
+    """The fitness outputs, stored once on every platform: otherwise XLA fuses (recomputes) cheap
+    elementwise fitness rules into every selection and compaction that reads ``fitness`` or
+    ``feasible``, gathers included. The optimization barrier prevents that in newer jax
+    versions, the reduction of :func:`_materialize` also in jax 0.10 on the CPU."""
+    return tuple(map(_materialize, jax.lax.optimization_barrier(values)))
 
 
-def _irwin_hall(b0: Array, b1: Array) -> Array:
-    """Approximately standard normal from two uint32 words: the sum of their four 16-bit halves.
-
-    Mean 0, variance 1, support +-2*sqrt(3), resolution 2^-16; needs no transcendental function
-    (an exact normal cost more than the grasp fitness per generation on a 2-core CPU).
-    """
-    total = (b0 & 0xFFFF) + (b0 >> 16) + (b1 & 0xFFFF) + (b1 >> 16)
-    return (total.astype(jnp.float32) * (1.0 / 65536.0) + (4.0 / 131072.0 - 2.0)) * np.sqrt(3.0)
+def _opaque(x: Array) -> Array:
+    """``x``, behind an optimization barrier: a constant XLA cannot fold into its consumers (the
+    loop's per-iteration inputs, so that every iteration runs the same compiled body)."""
+    return jax.lax.optimization_barrier(x)
 
 
-def _normal(key: Array, shape: tuple) -> Array:
-    """Approximately standard normal: the Irwin-Hall sum of four 16-bit uniforms."""
-    b = _bits(key, (2, *shape))
-    return _irwin_hall(b[0], b[1])
+def _switch(pred, on_true: Callable, on_false: Callable):
+    """``on_true()`` if ``pred`` else ``on_false()`` (same output types), by computing both and
+    selecting: inside the loop a ``lax.cond`` compiles a generation's arithmetic differently from
+    a standalone ``step``, so their genomes would not agree bit for bit."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true(), on_false())
 
 
-def _better(v1, i1, v2, i2):
-    """``(v1, i1)`` ranks before ``(v2, i2)``: a larger value, or the same and a smaller index."""
-    return (v1 > v2) | ((v1 == v2) & (i1 < i2))
+def _vmap_population_last(fn: Callable, genomes: PyTree) -> tuple:
+    """``vmap(fn)`` over ``genomes`` (leaves ``[N, ...]``), with the population axis moved last
+    first: a genome's small axes (fingers, joints) would otherwise be the arrays' minor
+    dimension, which XLA:CPU vectorises poorly."""
+    genomes = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), genomes)
+    return jax.vmap(fn, in_axes=-1)(genomes)
+
+
+def _floor_mod(y: Array, period: Array) -> Array:
+    """``y mod period`` by ``floor``: XLA:CPU computes a float remainder with a scalar libm call
+    per element."""
+    return y - period * jnp.floor(y / period)
+
+
+def _first_best_select(entrants: Array, score: Array) -> Array:
+    """``[..., k]`` entrants and their scores -> ``[...]`` the first best entrant, by selects
+    (fused: the GPU form)."""
+    w, best = entrants[..., 0], score[..., 0]
+    for t in range(1, entrants.shape[-1]):
+        better = score[..., t] > best
+        w, best = jnp.where(better, entrants[..., t], w), jnp.maximum(best, score[..., t])
+    return w
+
+
+def _first_best_reduce(entrants: Array, score: Array) -> Array:
+    """As :func:`_first_best_select`, by an argmax reduction (computed once: the CPU form)."""
+    return jnp.take_along_axis(entrants, jnp.argmax(score, -1)[..., None], -1)[..., 0]
+
+
+def _first_best(entrants: Array, score: Array) -> Array:
+    """``[..., k]`` entrants and their scores -> ``[...]`` the first entrant of the best score."""
+    return _platform_dependent(entrants, score, cpu=_first_best_reduce,
+                               default=_first_best_select)
+
+
+def _pick_by_select(second: Array, *arrays: Array) -> tuple[Array, ...]:
+    """Row ``2 i + second[i]`` of each ``[2 p, ...]`` array, by a select (the GPU form)."""
+    p = second.shape[0]
+    return tuple(jnp.where(second.reshape((p,) + (1,) * (x.ndim - 1)),
+                           x.reshape(p, 2, *x.shape[1:])[:, 1], x.reshape(p, 2, *x.shape[1:])[:, 0])
+                 for x in arrays)
+
+
+def _pick_by_gather(second: Array, *arrays: Array) -> tuple[Array, ...]:
+    """As :func:`_pick_by_select`, by a gather (the CPU form: XLA:CPU then reads the offspring
+    from memory instead of recomputing their mutation for both siblings)."""
+    rows = 2 * jnp.arange(second.shape[0]) + second.astype(jnp.int32)
+    return tuple(x[rows] for x in arrays)
+
+
+def _pick_rows(second: Array, *arrays: Array) -> tuple[Array, ...]:
+    """Row ``2 i + second[i]`` of each ``[2 p, ...]`` array (``second [p]`` bool)."""
+    return _platform_dependent(second, *arrays, cpu=_pick_by_gather, default=_pick_by_select)
+
+
+def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
+    """Sources of :func:`_refill_sources` by a cumulative sum and a scatter (the CPU form)."""
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    c = jnp.cumsum(ok.astype(jnp.int32))
+    rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
+    count = c[-1]
+    return rows[(i - c) % jnp.maximum(count, 1)], count
+
+
+def _refill_by_comparison(ok: Array) -> tuple[Array, Array]:
+    """As :func:`_refill_by_scatter`, by two ``[N, N]`` comparison-sums (the GPU form: one
+    kernel each, where XLA splits a cumulative sum into several)."""
+    n = ok.shape[0]
+    i = jnp.arange(n, dtype=jnp.int32)
+    c = jnp.sum((i[None, :] <= i[:, None]) & ok[None, :], axis=1, dtype=jnp.int32)
+    count = c[-1]
+    r = (i - c) % jnp.maximum(count, 1)
+    return jnp.sum(c[None, :] <= r[:, None], axis=1, dtype=jnp.int32), count
+
+
+def _compaction(ok: Array) -> tuple[Array, Array]:
+    """``[N]`` int32: for the ``j``-th slot that is not ``ok``, the ``(j mod count)``-th ``ok``
+    slot (other entries unspecified); and ``count``, the number of ``ok`` slots."""
+    return _platform_dependent(ok, cpu=_refill_by_scatter, default=_refill_by_comparison)
 
 
 def _top_indices(score: Array, k: int) -> Array:
@@ -239,11 +329,16 @@ def _top_indices(score: Array, k: int) -> Array:
     return jnp.stack(_top_index_list(score, k))
 
 
+def _better(v1, i1, v2, i2):
+    """``(v1, i1)`` ranks before ``(v2, i2)``: a larger value, or the same and a smaller index."""
+    return (v1 > v2) | ((v1 == v2) & (i1 < i2))
+
+
 def _top_index_list(score: Array, k: int) -> tuple[Array, ...]:
     """As :func:`_top_indices`, as ``k`` scalars.
 
-    One variadic reduction keeps a sorted top-``k`` list per element and merges lists (XLA's CPU
-    sort is slow, and ``k`` repeated argmax reductions are ``k`` kernels).
+    No sort: one variadic reduction keeps a sorted top-``k`` list per element and merges lists
+    (``k`` repeated argmax reductions would be ``k`` kernels).
     """
     if k > 8:
         return tuple(jax.lax.top_k(score, k)[1])
@@ -268,127 +363,223 @@ def _top_index_list(score: Array, k: int) -> tuple[Array, ...]:
     return out[1::2]
 
 
-def _reflect(x: Array, lo: Array, hi: Array) -> Array:
-    """Fold ``x`` back into ``[lo, hi]`` by mirror reflection (period ``2 (hi - lo)``).
+def _take_each(x: Array, indices: tuple[Array, ...]) -> Array:
+    """``x[jnp.stack(indices)]``, one index at a time (a dynamic slice each): no index vector to
+    store."""
+    return jnp.stack([x[i] for i in indices])
 
-    ``floor`` instead of ``mod``: XLA:CPU computes a float remainder with a scalar libm call per
-    element. The final clip only catches rounding at the ends.
+
+def _first_best_and_sum(score: Array, values: Array) -> tuple[Array, Array, Array]:
+    """The best ``score [N]``, its first index and the sum of ``values [N]``, in one variadic
+    reduction (one pass instead of an argmax and a sum). The index is ``int32`` max where every
+    score is NaN."""
+    def merge(a, b):
+        take = _better(b[0], b[1], a[0], a[1])
+        return jnp.where(take, b[0], a[0]), jnp.where(take, b[1], a[1]), a[2] + b[2]
+
+    return jax.lax.reduce(
+        (score, jnp.arange(score.shape[0], dtype=jnp.int32), values),
+        (jnp.float32(-jnp.inf), jnp.int32(np.iinfo(np.int32).max), jnp.float32(0.0)),
+        merge, (0,))
+
+
+def _rank_by_comparison(u: Array) -> Array:
+    """``[p, g]`` rank of each entry of ``u [p, g]`` in its row (0 for the smallest; distinct
+    values), by ``g`` comparisons instead of a sort."""
+    g = u.shape[1]
+    return sum((u[:, h:h + 1] < u).astype(jnp.int32) for h in range(g))
+
+
+# == Random numbers ===============================================================================
+# Every draw of a generation comes from one counter-based hash seeded by two threefry words:
+# threefry for every draw of a generation would cost more than its grasp fitness on a CPU, and
+# the operators need well-mixed, not cryptographic, numbers.
+def _hash(x: Array) -> Array:
+    """lowbias32 (C. Wellons, 2018): a fast, well-mixing bijection of uint32."""
+    x = x ^ (x >> 16)
+    x = x * jnp.uint32(0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = x * jnp.uint32(0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def _seed(key: Array) -> Array:
+    """uint32[2]: two threefry words of ``key`` that seed the counter-based hash."""
+    return jax.random.bits(key, (2,), jnp.uint32)
+
+
+def _hash_bits(seed: Array, shape: tuple) -> Array:
+    """uint32 random bits of ``shape``: the counter ``0, 1, ...`` hashed under ``seed [2]``."""
+    counter = jnp.arange(int(np.prod(shape)), dtype=jnp.uint32).reshape(shape)
+    return _hash(_hash(counter * jnp.uint32(0x9E3779B9) + seed[0]) ^ seed[1])
+
+
+def _bits(key: Array, shape: tuple) -> Array:
+    """uint32 random bits of ``shape`` from ``key``."""
+    return _hash_bits(_seed(key), shape)
+
+
+def _to_uniform(bits: Array) -> Array:
+    """float32 uniform on [0, 1), 24-bit resolution, from uint32 bits."""
+    return (bits >> 8).astype(jnp.float32) * jnp.float32(2.0**-24)
+
+
+def _below(bits: Array, p) -> Array:
+    """``_to_uniform(bits) < p`` for a constant probability ``p`` (scalar or array), in integers."""
+    threshold = np.ceil(np.clip(np.asarray(p, np.float64), 0.0, 1.0) * 2.0**24)
+    return (bits >> 8) < jnp.asarray(threshold.astype(np.uint32))
+
+
+def _index(bits: Array, size: int) -> Array:
+    """int32 uniform in ``[0, size)`` from uint32 bits."""
+    return jnp.minimum((_to_uniform(bits) * size).astype(jnp.int32), size - 1)
+
+
+def _uniform(key: Array, shape: tuple) -> Array:
+    """float32 uniform on [0, 1), 24-bit resolution."""
+    return _to_uniform(_bits(key, shape))
+
+
+def _irwin_hall(b0: Array, b1: Array) -> Array:
+    """Approximately standard normal from two uint32 words: the sum of their four 16-bit halves.
+
+    Mean 0, variance 1, support +-2*sqrt(3), resolution 2^-16; needs no transcendental function
+    (slow on a CPU).
     """
+    total = (b0 & 0xFFFF) + (b0 >> 16) + (b1 & 0xFFFF) + (b1 >> 16)
+    return (total.astype(jnp.float32) * (1.0 / 65536.0) + (4.0 / 131072.0 - 2.0)) * np.sqrt(3.0)
+
+
+def _normal(key: Array, shape: tuple) -> Array:
+    """Approximately standard normal: the Irwin-Hall sum of four 16-bit uniforms."""
+    b = _bits(key, (2, *shape))
+    return _irwin_hall(b[0], b[1])
+
+# == Operators ====================================================================================
+# Pure functions of arrays; ``p`` pairs of parents, ``s`` children per pair (2 with
+# keep_better_sibling, else 1), ``D`` genes, ``N`` population members.
+class _Layout(NamedTuple):
+    """Static description of the flat genome: which genes belong to which subtree."""
+
+    size: int
+    leaves: tuple  # ((groups, nodes), ...) in flat order; (0, size) for a leaf of rank != 2
+
+
+def _layout(lower: PyTree) -> _Layout:
+    leaves = []
+    for leaf in jax.tree_util.tree_leaves(lower):
+        leaf = np.asarray(leaf)
+        leaves.append(tuple(leaf.shape) if leaf.ndim == 2 else (0, leaf.size))
+    return _Layout(sum(g * n if g else n for g, n in leaves), tuple(leaves))
+
+
+def _score(fitness: Array, feasible: Array, sign: float) -> Array:
+    """``[N]`` ranking score, larger is better: ``sign * fitness``; infeasible and NaN are -inf."""
+    ok = feasible & ~jnp.isnan(fitness)
+    return jnp.where(ok, sign * fitness, -jnp.inf)
+
+
+def _tournament(bits: Array, score: Array, size: int) -> Array:
+    """``[p, 2]`` indices of two parents per pair: each the best of ``size`` members drawn with
+    replacement (the first drawn wins ties). ``bits [p, 2 size]`` uint32, ``score [N]``."""
+    n, p = score.shape[0], bits.shape[0]
+    entrants = _index(bits, n)
+    return _first_best(entrants.reshape(p, 2, size), score[entrants].reshape(p, 2, size))
+
+
+def _subtree_draws(groups: int, crossover_groups: int) -> int:
+    """Random words a leaf of ``groups`` groups needs for subtree crossover."""
+    if groups == 0:  # an extra leaf: swapped whole or not
+        return 1
+    m = min(crossover_groups, groups)
+    if m == groups:  # every group: one cut each
+        return groups
+    return 2 if m == 1 else 2 * groups  # which group and its cut, or a rank draw and a cut each
+
+
+def _subtree_mask(bits: Array, leaves: tuple, crossover_groups: int) -> Array:
+    """``[p, D]`` bool: the genes in the chosen subtrees (paper figure 3), from ``bits`` uint32
+    (``_subtree_draws`` words per leaf of ``leaves``, see :class:`_Layout`)."""
+    p = bits.shape[0]
+    pieces, col = [], 0
+    for groups, nodes in leaves:
+        used = _subtree_draws(groups, crossover_groups)
+        b = bits[:, col:col + used]
+        col += used
+        if groups == 0:  # an extra leaf is one node under the root: swapped whole
+            pieces.append(jnp.broadcast_to(_below(b, 0.5), (p, nodes)))
+            continue
+        m = min(crossover_groups, groups)
+        g = jnp.arange(groups)[:, None]
+        if m == groups:
+            chosen, cut = True, _index(b, nodes)[:, :, None]
+        elif m == 1:
+            chosen = g == _index(b[:, :1], groups)[:, :, None]  # [p, groups, 1]
+            cut = _index(b[:, 1:], nodes)[:, :, None]
+        else:  # the m groups with the smallest draws
+            chosen = (_rank_by_comparison(b[:, :groups]) < m)[:, :, None]
+            cut = _index(b[:, groups:], nodes)[:, :, None]
+        leaf = chosen & (jnp.arange(nodes) >= cut)  # [p, groups, nodes]
+        pieces.append(leaf.reshape(p, groups * nodes))
+    return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=1)
+
+
+def _crossover(a: Array, b: Array, mask: Array, bits: Array, rate: float,
+               siblings: int) -> Array:
+    """``[p, siblings, D]`` children of parents ``a, b [p, D]``: where ``mask [p, D]`` and the
+    pair crosses over (``bits [p, 1]``, probability ``rate``), the first child takes ``b``'s gene
+    and the second ``a``'s."""
+    swap = _materialize_on_cpu(mask & _below(bits, rate))
+    if siblings == 2:
+        return jnp.stack([jnp.where(swap, b, a), jnp.where(swap, a, b)], axis=1)
+    return jnp.where(swap, b, a)[:, None]
+
+
+def _mutate(children: Array, mutate_bits: Array, new_bits: Array, rate: np.ndarray,
+            lo: Array, hi: Array, scale: Array, kind: str) -> Array:
+    """``children [p, s, D]`` with each gene mutated with probability ``rate [D]``
+    (``mutate_bits [p, s D]``): a fresh uniform draw in ``[lo, hi]`` (``kind="uniform"``,
+    ``new_bits [p, s D]``) or a step of ``scale * (hi - lo)`` times an approximately normal draw
+    (``"gaussian"``, ``new_bits [p, 2 s D]``); bounds are not applied."""
+    p, s, d = children.shape
+    mutate = _below(mutate_bits.reshape(p, s, d), rate)
+    width = hi - lo
+    if kind == "uniform":
+        new = lo + _to_uniform(new_bits.reshape(p, s, d)) * width
+    else:
+        z = _irwin_hall(new_bits[:, :s * d], new_bits[:, s * d:]).reshape(p, s, d)
+        new = children + (scale * width) * z
+    return jnp.where(mutate, new, children)
+
+
+def _reflect(x: Array, lo: Array, hi: Array) -> Array:
+    """Fold ``x`` back into ``[lo, hi]`` by mirror reflection (period ``2 (hi - lo)``); the final
+    clip only catches rounding at the ends."""
     width = hi - lo
     safe = jnp.where(width > 0, width, 1.0)
     period = 2.0 * safe
-    y = x - lo
-    y = y - period * jnp.floor(y / period)
+    y = _floor_mod(x - lo, period)
     y = jnp.where(y > safe, period - y, y)
     return jnp.where(width > 0, jnp.clip(lo + y, lo, hi), lo)
 
 
-# Tests may set this to "cpu" or "default" to trace the other branch of _platform_dependent.
-_FORCE_BRANCH: str | None = None
+def _into_bounds(x: Array, lo: Array, hi: Array, mode: str) -> Array:
+    """``x`` brought into ``[lo, hi]``: ``"clip"`` or ``"reflect"`` (:func:`_reflect`)."""
+    return jnp.clip(x, lo, hi) if mode == "clip" else _reflect(x, lo, hi)
 
 
-# XLA:CPU fuses cheap producers into every consumer, and inside a fused loop it recomputes a
-# value for every element of the consumer that reads it: the generation's hash words for every
-# gene, a tournament or a crossover mask for every gene of the pair, the mutated offspring again
-# when the survivors are gathered. The CPU variants below end such values in a reduction, which
-# XLA never fuses into its consumers, so each is computed once (the engine alone then costs about
-# half as much on the CPU). On a GPU recomputation inside a kernel is nearly free and every extra
-# kernel costs a launch, so the other platforms keep everything fused. Both give the same numbers.
-
-def _tournament_select(entrants: Array, score: Array) -> Array:
-    """``[..., k]`` entrants and their scores -> ``[...]`` winners (first best), by selects."""
-    w, best = entrants[..., 0], score[..., 0]
-    for t in range(1, entrants.shape[-1]):
-        better = score[..., t] > best
-        w, best = jnp.where(better, entrants[..., t], w), jnp.maximum(best, score[..., t])
-    return w
+def _better_siblings(score: Array, *arrays: Array) -> tuple[Array, ...]:
+    """The better child of each pair: row ``2 i`` or ``2 i + 1`` of each ``[2 p, ...]`` array, by
+    ``score [2 p]`` (the first on ties)."""
+    score = score.reshape(-1, 2)
+    return _pick_rows(score[:, 1] > score[:, 0], *arrays)
 
 
-def _tournament_reduce(entrants: Array, score: Array) -> Array:
-    """As :func:`_tournament_select`, by an argmax reduction."""
-    return jnp.take_along_axis(entrants, jnp.argmax(score, -1)[..., None], -1)[..., 0]
-
-
-def _pick_by_select(second: Array, *arrays: Array) -> tuple[Array, ...]:
-    """Row ``2 i + second[i]`` of each ``[2 p, ...]`` array, by a select."""
-    p = second.shape[0]
-    return tuple(jnp.where(second.reshape((p,) + (1,) * (x.ndim - 1)),
-                           x.reshape(p, 2, *x.shape[1:])[:, 1], x.reshape(p, 2, *x.shape[1:])[:, 0])
-                 for x in arrays)
-
-
-def _pick_by_gather(second: Array, *arrays: Array) -> tuple[Array, ...]:
-    """As :func:`_pick_by_select`, by a gather (XLA:CPU then reads the offspring from memory
-    instead of recomputing their mutation for both siblings)."""
-    rows = 2 * jnp.arange(second.shape[0]) + second.astype(jnp.int32)
-    return tuple(x[rows] for x in arrays)
-
-
-def _materialize(x: Array) -> Array:
-    """``x``, computed once into memory: a max over ``x`` and its type's lowest value."""
-    if x.dtype == jnp.bool_:
-        low = False
-    elif jnp.issubdtype(x.dtype, jnp.floating):
-        low = -jnp.inf
-    else:
-        low = jnp.iinfo(x.dtype).min
-    return jnp.max(jnp.stack([x, jnp.full_like(x, low)]), axis=0)
-
-
-def _materialize_on_cpu(x: Array) -> Array:
-    """``x``; on the CPU computed once into memory (see :func:`_materialize`)."""
-    return _platform_dependent(x, cpu=_materialize, default=lambda x: x)
-
-
-def _platform_dependent(*args, cpu: Callable, default: Callable):
-    if _FORCE_BRANCH is not None:
-        return (cpu if _FORCE_BRANCH == "cpu" else default)(*args)
-    return jax.lax.platform_dependent(*args, cpu=cpu, default=default)
-
-
-def _switch(pred, on_true: Callable, on_false: Callable):
-    """``on_true()`` if ``pred`` else ``on_false()`` (same output types), by computing both
-    and selecting."""
-    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true(), on_false())
-
-
-def _opaque(x: Array) -> Array:
-    """``x``, behind an optimization barrier: a constant XLA cannot fold into its consumers."""
-    return jax.lax.optimization_barrier(x)
-
-
-def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
-    """Sources of :func:`_refill_sources` by a cumulative sum and a scatter (the CPU form)."""
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-    c = jnp.cumsum(ok.astype(jnp.int32))
-    rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
-    count = c[-1]
-    return rows[(i - c) % jnp.maximum(count, 1)], count
-
-
-def _refill_by_comparison(ok: Array) -> tuple[Array, Array]:
-    """As :func:`_refill_by_scatter`, by two ``[N, N]`` comparison-sums (one kernel each)."""
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-    c = jnp.sum((i[None, :] <= i[:, None]) & ok[None, :], axis=1, dtype=jnp.int32)
-    count = c[-1]
-    r = (i - c) % jnp.maximum(count, 1)
-    return jnp.sum(c[None, :] <= r[:, None], axis=1, dtype=jnp.int32), count
-
-
-def _refill_by_matmul(ok: Array) -> tuple[Array, Array]:
-    """As :func:`_refill_by_scatter`: the prefix count as a product with an upper-triangular
-    0/1 matrix (bfloat16 0/1, float32 sums: exact for ``N < 2**24``; vmapped, one matrix
-    product for the whole batch) and each slot's source by a binary search."""
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-    upper = jnp.asarray(np.triu(np.ones((n, n), np.float32)), jnp.bfloat16)
-    c = jnp.dot(ok.astype(jnp.bfloat16), upper, preferred_element_type=jnp.float32)
-    c = c.astype(jnp.int32)  # c[i] = number of ok slots in [0, i]
-    count = c[-1]
-    r = (i - c) % jnp.maximum(count, 1)
-    return jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32), count
+def _with_elites(score: Array, members: tuple, k: int, children: tuple) -> tuple:
+    """The ``k`` best of ``members`` (arrays ``[N, ...]`` ranked by ``score [N]``, ties to the
+    smaller index), best first, before each array of ``children``."""
+    elite = _top_index_list(score, k)
+    return tuple(jnp.concatenate([_take_each(x, elite), y]) for x, y in zip(members, children))
 
 
 def _refill_sources(ok: Array) -> tuple[Array, Array]:
@@ -396,12 +587,17 @@ def _refill_sources(ok: Array) -> tuple[Array, Array]:
 
     ``ok`` slots keep their own genome; the ``j``-th slot that is not ok gets the ``(j mod
     count)``-th ok one (a compaction by prefix count). If none is ok every slot keeps its own.
-    On the CPU a cumulative sum and a scatter are cheapest; elsewhere (GPU) two [N, N]
-    comparison-sums are one kernel each, where XLA splits a cumulative sum into several
-    (:func:`_refill_by_matmul` is the candidate to measure against them).
     """
-    src, count = _platform_dependent(ok, cpu=_refill_by_scatter, default=_refill_by_comparison)
+    src, count = _compaction(ok)
     return jnp.where(ok | (count == 0), jnp.arange(ok.shape[0], dtype=jnp.int32), src), count
+
+
+def _refill(population: Array, fitness: Array, feasible: Array) -> tuple[Array, Array, Array]:
+    """Infeasible (or NaN) slots refilled with copies of the feasible members, in turn (no sort):
+    every slot gets a feasible genome, or (none feasible) every slot keeps its own."""
+    ok = feasible & ~jnp.isnan(fitness)
+    src, count = _refill_sources(ok)
+    return population[src], fitness[src], jnp.broadcast_to(count > 0, ok.shape)
 
 
 def _generations(num_generations) -> int:
@@ -409,7 +605,7 @@ def _generations(num_generations) -> int:
         raise ValueError(f"num_generations must be an integer >= 0, got {num_generations!r}")
     return int(num_generations)
 
-
+# == The engine ==================================================================================
 class GeneticSearch:
     """Tree-genome genetic search; every method is pure, jit-able and vmap-able.
 
@@ -508,7 +704,7 @@ class GeneticSearch:
         if c.crossover == "uniform":
             widths["swap"] = d
         else:
-            widths["subtree"] = sum(self._subtree_draws(g) for g, _ in lay.leaves)
+            widths["subtree"] = sum(_subtree_draws(g, c.crossover_groups) for g, _ in lay.leaves)
         widths["mutate"] = s * d
         widths["new"] = (2 if c.mutation == "gaussian" else 1) * s * d
         start, out = 0, {}
@@ -516,15 +712,6 @@ class GeneticSearch:
             out[name] = (start, start + w)
             start += w
         return out
-
-    def _subtree_draws(self, groups: int) -> int:
-        """Random words a leaf of ``groups`` groups needs for subtree crossover."""
-        if groups == 0:  # an extra leaf: swapped whole or not
-            return 1
-        m = min(self.config.crossover_groups, groups)
-        if m == groups:  # every group: one cut each
-            return groups
-        return 2 if m == 1 else 2 * groups  # which group and its cut, or a rank draw and a cut each
 
     def _evaluate(self, flat_population: Array, args) -> tuple[Array, Array]:
         def one(genome):
@@ -535,49 +722,22 @@ class GeneticSearch:
                 value, feasible = out, True
             return jnp.asarray(value, jnp.float32), jnp.asarray(feasible, bool)
 
-        # The population axis goes last: a genome's small axes (fingers, joints) would
-        # otherwise be the arrays' minor dimension, which XLA:CPU vectorises poorly.
-        genomes = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1),
-                                         jax.vmap(self._unravel)(flat_population))
-        # Stored once, on every platform: otherwise XLA fuses (recomputes) cheap elementwise
-        # fitness rules into every selection/compaction op that reads `fitness` or
-        # `feasible`, gathers included. The barrier prevents that with jax 0.12, the
-        # reduction of _materialize also with jax 0.10 on the CPU (grasp search 8.0 -> 2.3 ms
-        # per generation there; 6.6 -> 1.7 ms with the barrier on jax 0.12).
-        out = jax.lax.optimization_barrier(jax.vmap(one, in_axes=-1)(genomes))
-        return tuple(map(_materialize, out))
+        return _stored_once(_vmap_population_last(one, jax.vmap(self._unravel)(flat_population)))
 
     def _score(self, fitness: Array, feasible: Array) -> Array:
         """Larger is better; infeasible and NaN are -inf."""
-        ok = feasible & ~jnp.isnan(fitness)
-        return jnp.where(ok, self._sign * fitness, -jnp.inf)
+        return _score(fitness, feasible, self._sign)
 
     def _sample_uniform(self, seed: Array, n: int) -> Array:
         """``[n, D]`` genomes uniform in the bounds, from ``seed [2]`` (see :func:`_seed`)."""
         u = _to_uniform(_hash_bits(seed, (n, self._layout.size)))
         return self._lo + u * (self._hi - self._lo)
 
-    def _survivors(self, population, fitness, feasible):
-        """Refill infeasible slots with copies of the feasible genomes, in turn (no sort)."""
-        ok = feasible & ~jnp.isnan(fitness)
-        src, count = _refill_sources(ok)
-        # every slot gets a feasible genome, or (none feasible) every slot keeps an infeasible one
-        return population[src], fitness[src], jnp.broadcast_to(count > 0, ok.shape)
-
     def _with_best(self, state: EvolutionState, population, fitness, feasible):
         """The new population in ``state``, best so far updated; and the sum of its fitness."""
         score = self._score(fitness, feasible)
-        n = score.shape[0]
-
-        def merge(a, b):  # (score, index, fitness sum): the argmax (first best) and a sum
-            take = _better(b[0], b[1], a[0], a[1])
-            return jnp.where(take, b[0], a[0]), jnp.where(take, b[1], a[1]), a[2] + b[2]
-
-        best, i, total = jax.lax.reduce(
-            (score, jnp.arange(n, dtype=jnp.int32), fitness),
-            (jnp.float32(-jnp.inf), jnp.int32(np.iinfo(np.int32).max), jnp.float32(0.0)),
-            merge, (0,))
-        i = jnp.minimum(i, n - 1)
+        best, i, total = _first_best_and_sum(score, fitness)
+        i = jnp.minimum(i, score.shape[0] - 1)
         old = jnp.where(state.best_feasible, self._sign * state.best_fitness, -jnp.inf)
         better = best > old
         state = state._replace(
@@ -600,7 +760,7 @@ class GeneticSearch:
             population=self._sample_uniform(_seed(jax.random.split(key)[0]), n),
             fitness=jnp.full((n,), -self._sign * jnp.inf, jnp.float32))
         state = state._replace(best_genome=state.population[0])
-        return self._with_best(state, *self._survivors(
+        return self._with_best(state, *_refill(
             state.population, state.fitness, state.feasible))[0]
 
     def _empty_state(self) -> EvolutionState:
@@ -634,77 +794,25 @@ class GeneticSearch:
 
     def _offspring(self, seed: Array, state: EvolutionState, scale: Array) -> Array:
         """``[num_offspring, D]`` children; ``seed [2]`` uint32, ``scale`` the mutation scale."""
-        c, lay = self.config, self._layout
-        n, p, d, k = c.population_size, self.num_children, lay.size, c.tournament_size
-        s = 2 if c.keep_better_sibling else 1
+        c = self.config
+        p, d = self.num_children, self._layout.size
         cols = self._columns
         bits = _materialize_on_cpu(_hash_bits(seed, (p, max(stop for _, stop in cols.values()))))
         part = lambda name: bits[:, cols[name][0]:cols[name][1]]
 
-        # Tournaments: the best of k random members (the first one on ties), for 2 parents.
-        entrants = jnp.minimum((_to_uniform(part("entrants")) * n).astype(jnp.int32), n - 1)
-        score = self._score(state.fitness, state.feasible)[entrants]  # [p, 2k]
-        winners = _platform_dependent(entrants.reshape(p, 2, k), score.reshape(p, 2, k),
-                                      cpu=_tournament_reduce, default=_tournament_select)
-        a, b = state.population[winners[:, 0]], state.population[winners[:, 1]]  # [p, d]
-
-        # Crossover mask [p, d]: genes that b gives to the first child (and a to the second).
+        winners = _tournament(part("entrants"), self._score(state.fitness, state.feasible),
+                              c.tournament_size)
+        a, b = state.population[winners[:, 0]], state.population[winners[:, 1]]  # [p, D]
         if c.crossover == "uniform":
-            swap = _below(part("swap"), 0.5)
+            mask = _below(part("swap"), 0.5)
         else:
-            swap = self._subtree_mask(part("subtree"))
-        swap = _materialize_on_cpu(swap & _below(part("cross"), c.crossover_rate))
-        if s == 2:
-            children = jnp.stack([jnp.where(swap, b, a), jnp.where(swap, a, b)], axis=1)
-        else:
-            children = jnp.where(swap, b, a)[:, None]  # [p, s, d]
-
-        # Mutation.
-        mutate = _below(part("mutate").reshape(p, s, d), self._rate_np)
-        width = self._hi - self._lo
-        new_bits = part("new")
-        if c.mutation == "uniform":
-            new = self._lo + _to_uniform(new_bits.reshape(p, s, d)) * width
-        else:
-            z = _irwin_hall(new_bits[:, :s * d], new_bits[:, s * d:]).reshape(p, s, d)
-            new = children + (scale * width) * z
-        children = jnp.where(mutate, new, children)
-        if c.bounds == "clip":
-            children = jnp.clip(children, self._lo, self._hi)
-        else:
-            children = _reflect(children, self._lo, self._hi)
-        return children.reshape(p * s, d)
-
-    def _subtree_mask(self, bits: Array) -> Array:
-        """[p, d] mask of the genes in the chosen subtrees (paper figure 3) from uint32 draws."""
-        c = self.config
-        p = bits.shape[0]
-        pieces, col = [], 0
-        index = lambda b, size: jnp.minimum((_to_uniform(b) * size).astype(jnp.int32), size - 1)
-        for groups, nodes in self._layout.leaves:
-            used = self._subtree_draws(groups)
-            b = bits[:, col:col + used]
-            col += used
-            if groups == 0:  # an extra leaf is one node under the root: swapped whole
-                pieces.append(jnp.broadcast_to(_below(b, 0.5), (p, nodes)))
-                continue
-            m = min(c.crossover_groups, groups)
-            g = jnp.arange(groups)[:, None]
-            if m == groups:
-                chosen, cut = True, index(b, nodes)[:, :, None]
-            elif m == 1:
-                chosen = g == index(b[:, :1], groups)[:, :, None]  # [p, groups, 1]
-                cut = index(b[:, 1:], nodes)[:, :, None]
-            else:
-                # The m groups with the smallest draws (a rank by comparisons: XLA's CPU sort is
-                # slow).
-                u = b[:, :groups]
-                rank = sum((u[:, h:h + 1] < u).astype(jnp.int32) for h in range(groups))
-                chosen = (rank < m)[:, :, None]
-                cut = index(b[:, groups:], nodes)[:, :, None]
-            leaf = chosen & (jnp.arange(nodes) >= cut)  # [p, groups, nodes]
-            pieces.append(leaf.reshape(p, groups * nodes))
-        return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=1)
+            mask = _subtree_mask(part("subtree"), self._layout.leaves, c.crossover_groups)
+        children = _crossover(a, b, mask, part("cross"), c.crossover_rate,
+                              2 if c.keep_better_sibling else 1)
+        children = _mutate(children, part("mutate"), part("new"), self._rate_np, self._lo,
+                           self._hi, scale, c.mutation)
+        children = _into_bounds(children, self._lo, self._hi, c.bounds)
+        return children.reshape(-1, d)
 
     def _tell(self, state: EvolutionState, population: PyTree, fitness: Array,
               feasible: Array | None = None) -> EvolutionState:
@@ -718,27 +826,21 @@ class GeneticSearch:
         """The next state, and the sum of its fitness values (for the history)."""
         state = state._replace(generation=state.generation + 1,
                                evaluations=state.evaluations + self.num_offspring)
-        return self._with_best(state, *self._survivors(*self._members(state, flat, fitness,
-                                                                      feasible)))
+        members = self._members(state, flat, fitness, feasible)
+        return self._with_best(state, *_refill(*members))
 
     def _members(self, state, flat, fitness, feasible) -> tuple[Array, Array, Array]:
         """The next population before survival: the elites of ``state`` and the surviving
         children of the ``num_offspring`` evaluated ``flat`` (``[N, D]``, ``[N]``, ``[N]``)."""
         c = self.config
-        if c.keep_better_sibling:  # the better of each pair of siblings
-            p = self.num_children
-            score = self._score(fitness, feasible).reshape(p, 2)
-            second = score[:, 1] > score[:, 0]
-            flat, fitness, feasible = _platform_dependent(
-                second, flat, fitness, feasible, cpu=_pick_by_gather, default=_pick_by_select)
-        e = c.num_elites
-        if e:
-            # one index at a time (a dynamic slice each): no index vector to materialise
-            elite = _top_index_list(self._score(state.fitness, state.feasible), e)
-            take = lambda x: jnp.stack([x[i] for i in elite])
-            flat = jnp.concatenate([take(state.population), flat])
-            fitness = jnp.concatenate([take(state.fitness), fitness])
-            feasible = jnp.concatenate([take(state.feasible), feasible])
+        if c.keep_better_sibling:
+            flat, fitness, feasible = _better_siblings(self._score(fitness, feasible), flat,
+                                                       fitness, feasible)
+        if c.num_elites:
+            flat, fitness, feasible = _with_elites(
+                self._score(state.fitness, state.feasible),
+                (state.population, state.fitness, state.feasible), c.num_elites,
+                (flat, fitness, feasible))
         return flat, fitness, feasible
 
     def _iterate(self, seed: Array, scale: Array, init_round: Array, state: EvolutionState,
@@ -747,15 +849,13 @@ class GeneticSearch:
 
         ``init_round`` (int32 scalar): ``r >= 0`` for initialisation round ``r``, negative for
         a generation. The initialisation runs in the loop so that a whole run compiles the
-        fitness once (with a loop of its own, a grasp search compiled in 8.8 s instead of 5.0 s
-        on the CPU, benchmarks/RESULTS.md): round 0 fills every slot with a uniform draw, round
-        ``r >= 1`` redraws the slots still infeasible, and after round ``init_rounds``
-        infeasible slots are refilled and the best so far is set. A round evaluates
+        fitness once: round 0 fills every slot with a uniform draw, round ``r >= 1`` redraws
+        the slots still infeasible, and after round ``init_rounds`` infeasible slots are
+        refilled and the best so far is set. A round evaluates
         ``max(N, num_offspring)`` draws, as a generation evaluates its offspring (and, where
         ``N > num_offspring``, ``N - num_offspring`` repeats of them); the first ``N`` draws
-        fill the slots. Both kinds of pass are computed and one is selected (a
-        ``lax.cond`` compiled the generation's arithmetic differently from a standalone
-        ``step``). Returns the next state and the sum of its fitness values (for the history).
+        fill the slots. Both kinds of pass are computed and one is selected (:func:`_switch`).
+        Returns the next state and the sum of its fitness values (for the history).
         """
         c = self.config
         n, m = c.population_size, self.num_offspring
@@ -790,7 +890,7 @@ class GeneticSearch:
             unsettled,
             lambda: (state._replace(population=flat, fitness=fit, feasible=feas),
                      jnp.float32(0.0)),
-            lambda: self._with_best(state, *self._survivors(flat, fit, feas)))
+            lambda: self._with_best(state, *_refill(flat, fit, feas)))
 
     def _step(self, key: Array, state: EvolutionState, *args) -> EvolutionState:
         # a generation as run's loop body computes it (see _run_impl)
@@ -815,7 +915,7 @@ class GeneticSearch:
             state = self._empty_state()
         # Every iteration, of a resumed run or of an unrolled loop's remainder too, is the same
         # loop body: the same compiled arithmetic, so a split run gives the same genomes bit
-        # for bit. Hidden from XLA, the constant rounds cannot fold the body's branches away.
+        # for bit (the rounds are opaque: XLA cannot specialise the body on them).
         rounds = _opaque(rounds)
         scales = (jax.vmap(self.config.mutation_scale)(generations)
                   if callable(self.config.mutation_scale) else None)
@@ -824,7 +924,7 @@ class GeneticSearch:
             seed, scale, init_round = xs
             state, total = self._iterate(seed, self._scale if scale is None else scale,
                                          init_round, state, args)
-            # After survival either every member is feasible or none is (see _refill_sources).
+            # After survival either every member is feasible or none is (see _refill).
             ok = state.feasible[0]
             stats = jnp.stack([state.best_fitness,
                                jnp.where(ok, total / state.fitness.shape[0], jnp.nan),
@@ -923,11 +1023,11 @@ class GeneticSearch:
         return self._unravel(flat)
 
 
-CPU_CHUNK_SIZE = 8  # searches vmapped together on a CPU device (run_batch's default there)
-# population members vmapped together on a GPU/TPU device (run_batch's default there): 128
-# searches of 400 on an H100 ran 3.1x faster than one vmap of 1024 (whose intermediates of
-# 0.8 M evaluations a generation no longer fit the cache), 64 about as fast as 128
-ACCELERATOR_CHUNK_MEMBERS = 51_200
+# == Batches of searches ==========================================================================
+# run_batch's default chunk sizes: a chunk's population stays in cache (a CPU), or its
+# generation's intermediates do (a GPU); benchmarks/throughput.py's batch case measures them.
+CPU_CHUNK_SIZE = 8  # searches vmapped together on a CPU device
+ACCELERATOR_CHUNK_MEMBERS = 51_200  # population members vmapped together on a GPU/TPU device
 
 
 def auto_chunk_size(search: GeneticSearch, searches_per_device: int,
@@ -966,10 +1066,10 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
       chunk_size: how many searches each device evolves together (vmapped); the chunks of a
         device run one after another.  ``None``: all of them at once.  ``"auto"`` (default,
         :func:`auto_chunk_size`): up to :data:`CPU_CHUNK_SIZE` (8) searches on CPUs, where
-        the population of a few searches stays in cache (at B = 32 on the 2-core CPU 1.4x
-        faster than one vmap); up to 51 200 population members (128 searches of 400) on GPUs
-        and TPUs (at B = 1024 on an H100 3.1x faster than one vmap); balanced so that little
-        padding is needed.  Results do not depend on it (up to float32 rounding of the
+        the population of a few searches stays in cache; up to
+        :data:`ACCELERATOR_CHUNK_MEMBERS` (51 200) population members (128 searches of 400) on
+        GPUs and TPUs, whose generation's intermediates then stay in cache; balanced so that
+        little padding is needed.  Results do not depend on it (up to float32 rounding of the
         vmapped fitness, which XLA may sum in another order).
 
     Returns a :class:`RunResult` whose every leaf has a leading ``[B]`` axis.
@@ -1021,7 +1121,7 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
     return jax.tree_util.tree_map(lambda x: x[:b], out)
 
 
-# -- checkpoints -------------------------------------------------------------------------------
+# == Checkpoints ==================================================================================
 def save_state(path: str | os.PathLike, state: EvolutionState) -> None:
     """Write ``state`` to ``path`` (``.npz``) atomically: a crash never leaves a partial file."""
     path = os.fspath(path)

@@ -526,7 +526,7 @@ def _refill_reference(ok):
 
 
 @pytest.mark.parametrize("n", [1, 7, 400, 797])
-@pytest.mark.parametrize("form", ["scatter", "comparison", "matmul"])
+@pytest.mark.parametrize("form", ["scatter", "comparison"])
 def test_refill_forms_equal_the_rule(n, form):
     """Each form of the compaction (under vmap and jit) gives the rule's sources, also with
     no and with every slot feasible."""
@@ -542,15 +542,44 @@ def test_refill_forms_equal_the_rule(n, form):
 
 
 @pytest.mark.parametrize("branch", ["cpu", "default"])
-def test_refill_sources_on_each_platform_branch(monkeypatch, branch):
+def test_refill_sources_on_each_platform_branch(branch):
     rng = np.random.default_rng(3)
     ok = rng.random((4, 400)) < np.array([0.0, 0.3, 0.8, 1.0])[:, None]
-    monkeypatch.setattr(evolve, "_FORCE_BRANCH", branch)
-    src, count = jax.jit(jax.vmap(evolve._refill_sources))(jnp.asarray(ok))
+    with evolve._platform_forms(branch):
+        src, count = jax.jit(jax.vmap(evolve._refill_sources))(jnp.asarray(ok))
     for b in range(4):
         expect, expect_count = _refill_reference(ok[b])
         assert int(count[b]) == expect_count
         np.testing.assert_array_equal(src[b], expect)
+
+
+def test_first_best_and_pick_forms_equal_the_rule():
+    """Both platform forms of the tournament winner (the first entrant of the best score) and
+    of the sibling pick (row 2 i + second[i]) give the rule's result."""
+    rng = np.random.default_rng(4)
+    entrants = rng.integers(0, 50, (30, 2, 3)).astype(np.int32)
+    score = rng.integers(0, 3, (30, 2, 3)).astype(np.float32)  # many ties
+    score[0, 0] = -np.inf
+    expect = np.take_along_axis(entrants, np.argmax(score, -1)[..., None], -1)[..., 0]
+    for form in (evolve._first_best_select, evolve._first_best_reduce):
+        np.testing.assert_array_equal(form(jnp.asarray(entrants), jnp.asarray(score)), expect)
+    second = rng.random(30) < 0.5
+    rows = rng.normal(size=(60, 4)).astype(np.float32)
+    flags = rng.random(60) < 0.5
+    want = 2 * np.arange(30) + second
+    for form in (evolve._pick_by_select, evolve._pick_by_gather):
+        got = form(jnp.asarray(second), jnp.asarray(rows), jnp.asarray(flags))
+        np.testing.assert_array_equal(got[0], rows[want])
+        np.testing.assert_array_equal(got[1], flags[want])
+
+
+def test_platform_forms_is_scoped_and_checked():
+    with evolve._platform_forms("default"):
+        assert evolve._FORMS.get() == "default"
+    assert evolve._FORMS.get() is None
+    with pytest.raises(ValueError, match="platform"):
+        with evolve._platform_forms("gpu"):
+            pass
 
 
 @pytest.mark.parametrize("k", [1, 2, 3, 5, 12])
@@ -575,7 +604,7 @@ def test_run_equals_steps_with_fold_in(search):
     close((run.fitness, run.best_fitness), (state.fitness, state.best_fitness))
 
 
-def test_cpu_and_other_platform_variants_agree(monkeypatch):
+def test_cpu_and_other_platform_variants_agree():
     """The GPU/TPU code paths (no CPU-only materialisation; comparison-sum compaction) give the
     same genomes bit for bit (fitness values up to rounding: the fitness fuses differently);
     checked here on the CPU."""
@@ -584,9 +613,9 @@ def test_cpu_and_other_platform_variants_agree(monkeypatch):
 
     runs = {}
     for branch in ("cpu", "default"):
-        monkeypatch.setattr(evolve, "_FORCE_BRANCH", branch)
-        s = GeneticSearch(fitness, LO, HI, population_size=48, mutation_rate=0.3)
-        runs[branch] = s.run(jax.random.key(2), 40)
+        with evolve._platform_forms(branch):  # the forms are chosen when run is traced
+            s = GeneticSearch(fitness, LO, HI, population_size=48, mutation_rate=0.3)
+            runs[branch] = s.run(jax.random.key(2), 40)
     assert_same_run(runs["cpu"], runs["default"])
     assert bool(runs["cpu"].best_feasible)
 
