@@ -1,15 +1,107 @@
-"""Shared helpers of the benchmarks: machine description, timing, peak-memory sampling."""
+"""Shared helpers of the benchmarks: the grasp search they measure, result files, machine
+description, timing, peak-memory sampling."""
 
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import os
 import platform
+import re
 import resource
 import statistics
 import sys
 import threading
 import time
+
+RESULTS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+
+
+# -- the grasp search --------------------------------------------------------------------------
+def grasp_config(**flags):
+    """The configuration of ``python -m jaxgrasp.run`` with ``flags`` (the CLI's flag names,
+    e.g. ``objective=``, ``size=``, ``search=dict(population=...)``) applied."""
+    from jaxgrasp import fitness
+    from jaxgrasp.config import resolve
+
+    return resolve(flags=flags or None, valid_weights=set(fitness.TERMS))
+
+
+def grasp_setup(cfg=None, **build_kw):
+    """``(cfg, problem, box, search)``: the grasp search of ``cfg`` (default: the CLI's default
+    job, the paper's Example 1), built as the CLI builds it. Every benchmark builds its grasp
+    search here."""
+    from jaxgrasp.config import resolve
+    from jaxgrasp.run import build
+
+    cfg = resolve() if cfg is None else cfg
+    problem, box, search = build(cfg, **build_kw)
+    return cfg, problem, box, search
+
+
+# -- result files ------------------------------------------------------------------------------
+_VENDOR_WORDS = {"nvidia", "tesla", "geforce", "quadro", "amd", "radeon", "instinct"}
+
+
+def short_device_name(kind: str) -> str:
+    """A device kind's short model name in lower case: ``"NVIDIA H100 80GB HBM3"`` -> ``"h100"``,
+    ``"NVIDIA A100-SXM4-40GB"`` -> ``"a100"``, ``"NVIDIA GeForce RTX 4090"`` -> ``"rtx4090"``."""
+    words = [w for w in re.split(r"[\s_]+", kind.strip()) if w and w.lower() not in _VENDOR_WORDS]
+    if not words:
+        return ""
+    name = words[0].split("-")[0]
+    if not any(ch.isdigit() for ch in name) and len(words) > 1:  # "RTX 4090", "TPU v4"
+        name += words[1].split("-")[0]
+    return re.sub(r"[^a-z0-9]", "", name.lower())
+
+
+def device_name() -> str:
+    """``"cpu"`` or the short name of JAX's default device (:func:`short_device_name`)."""
+    import jax
+
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return "cpu"
+    return short_device_name(str(device.device_kind)) or device.platform
+
+
+def result_path(benchmark: str, *settings: str, device: str | None = None) -> str:
+    """``benchmarks/results/<benchmark>[-<setting>...]_<device>.json``: a benchmark's result
+    file, overwritten by its next run in the same setting on the same kind of device
+    (``device`` default :func:`device_name`). Empty settings are left out."""
+    name = "-".join([benchmark, *(s for s in settings if s)])
+    return os.path.join(RESULTS_DIR, f"{name}_{device or device_name()}.json")
+
+
+def jsonable(x):
+    """A JSON-safe copy of ``x``: NaN and infinities -> None, tuples -> lists, NumPy scalars and
+    arrays -> Python numbers and lists."""
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def write_json(path: str, doc) -> str:
+    """Write ``doc`` (:func:`jsonable`) as JSON to ``path`` atomically, its folder made if
+    needed; returns ``path``."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(jsonable(doc), f, indent=1, allow_nan=False)
+    os.replace(tmp, path)
+    return path
 
 
 def cpu_model() -> str:
@@ -24,6 +116,7 @@ def cpu_model() -> str:
 
 
 def machine_info() -> dict:
+    """The machine a result was measured on: CPU, platform, Python, JAX devices, load."""
     import jax
 
     devices = jax.devices()
@@ -48,9 +141,12 @@ def machine_info() -> dict:
 
 
 def package_versions() -> dict:
-    out = {}
-    for name in ("jax", "jaxlib", "numpy", "deap", "evosax", "optax", "flax", "jax-cuda12-plugin",
-                 "jaxgrasp"):
+    """Versions of jaxgrasp and of the packages the benchmarks use (those installed)."""
+    import jaxgrasp
+
+    out = {"jaxgrasp": jaxgrasp.__version__}
+    for name in ("jax", "jaxlib", "numpy", "optax", "mujoco", "mujoco-mjx", "deap", "evosax",
+                 "flax", "jax-cuda12-plugin"):
         try:
             out[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
@@ -61,12 +157,10 @@ def package_versions() -> dict:
 def finish(result: dict, path: str | None) -> dict:
     """``result`` with the machine and package versions added, written as JSON to ``path``
     (when given)."""
-    import json
-
     result.update(machine=machine_info(), versions=package_versions())
     if path:
-        with open(path, "w") as f:
-            json.dump(result, f, indent=1)
+        write_json(path, result)
+        print(f"wrote {path}")
     return result
 
 

@@ -1,6 +1,7 @@
 """Compile time of the programs a grasp search compiles, side by side in one process.
 
-    python -m benchmarks.compile_time [--generations 200] [--json FILE]
+    python -m benchmarks.compile_time [--generations 200] [--programs fitness,run] [--cli R]
+        [--json FILE]
 
 The default problem of ``python -m jaxgrasp.run`` (Salisbury hand, long box, every default
 term and rule). For each program: tracing and lowering (Python/JAX) and XLA's compile, in
@@ -20,15 +21,21 @@ as they are needed (``--compile-threads 0``) and side by side in threads, the re
 beside the search's and their run (the default); seconds of the process, the printed search
 wall time, and the fitness (the same in both).
 
-``run / fitness`` and ``run / run_resumed`` are the ratios to read: the initialisation shares
-the loop's compiled fitness since session 7 (``run / run_resumed`` near 1; it was about 1.7
-with a loop of its own).
+``run / fitness`` and ``run / run_resumed`` are the ratios to read: the initialisation runs in
+the generation loop and shares its compiled fitness, so ``run / run_resumed`` is near 1.
+
+Results: ``benchmarks/results/compile-time_<device>.json`` (``--json`` elsewhere), overwritten
+by the next run.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+
+from benchmarks import common
+
+PROGRAMS = ("fitness", "run", "run_resumed", "evaluate", "grasp_quality", "report")
 
 
 def _timed(fn, *args) -> dict:
@@ -40,30 +47,32 @@ def _timed(fn, *args) -> dict:
     return {"trace_lower_s": t1 - t0, "xla_s": t2 - t1, "total_s": t2 - t0}
 
 
-def measure(generations: int) -> dict:
+def measure(generations: int, programs=PROGRAMS) -> dict:
+    """``{program: {trace_lower_s, xla_s, total_s, per_fitness}}`` for ``programs`` (the
+    fitness always: it is the unit of ``per_fitness``)."""
     import jax
     import jax.numpy as jnp
 
     from jaxgrasp import run as cli
-    from jaxgrasp.config import resolve
 
-    problem, box, search = cli.build(resolve())
+    _, problem, box, search = common.grasp_setup()
     key = jax.random.key(0)
     q = jnp.zeros(problem.genome_shape)
-    state = search.init(key, box)
     population = jnp.zeros((search.num_offspring, *problem.genome_shape))
-    out = {
-        "fitness": _timed(jax.jit(jax.vmap(problem.fitness, in_axes=(0, None))), population,
-                          box),
-        "run": _timed(jax.jit(search._run_impl, static_argnums=(1,)), key, generations, None,
-                      (box,)),
-        "run_resumed": _timed(jax.jit(search._run_impl, static_argnums=(1,)), key, generations,
-                              state, (box,)),
-        "evaluate": _timed(jax.jit(problem._report_impl), q, box),
-        "grasp_quality": _timed(jax.jit(lambda q, box: cli.grasp_quality(problem, q, box)),
-                                q, box),
-        "report": _timed(jax.jit(lambda q, box: cli.report_values(problem, q, box)), q, box),
+    state = jax.eval_shape(lambda: search.init(key, box)) if "run_resumed" in programs else None
+    jobs = {
+        "fitness": lambda: _timed(jax.jit(jax.vmap(problem.fitness, in_axes=(0, None))),
+                                  population, box),
+        "run": lambda: _timed(jax.jit(lambda k, b: search.run(k, generations, b)), key, box),
+        "run_resumed": lambda: _timed(jax.jit(lambda k, s, b: search.run(k, generations, b,
+                                                                     state=s)), key, state, box),
+        "evaluate": lambda: _timed(jax.jit(problem._report_impl), q, box),
+        "grasp_quality": lambda: _timed(jax.jit(lambda q, box: cli.grasp_quality(problem, q,
+                                                                                box)), q, box),
+        "report": lambda: _timed(jax.jit(lambda q, box: cli.report_values(problem, q, box)),
+                                 q, box),
     }
+    out = {name: job() for name, job in jobs.items() if name == "fitness" or name in programs}
     unit = out["fitness"]["total_s"]
     for row in out.values():
         row["per_fitness"] = row["total_s"] / unit
@@ -95,23 +104,34 @@ def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m benchmarks.compile_time",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("--generations", type=int, default=200, help="scan length of the runs")
+    p.add_argument("--programs", default=",".join(PROGRAMS),
+                   help=f"comma-separated subset of {','.join(PROGRAMS)} (default all)")
     p.add_argument("--cli", type=int, default=0, metavar="R",
                    help="also time the default CLI job R times each way (see above)")
-    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--json", metavar="FILE",
+                   help="default: benchmarks/results/compile-time_<device>.json")
     args = p.parse_args(argv)
+    programs = [s.strip() for s in args.programs.split(",") if s.strip()]
+    bad = sorted(set(programs) - set(PROGRAMS))
+    if bad:
+        p.error(f"unknown programs {bad}")
     import jax
 
-    jax.config.update("jax_enable_compilation_cache", False)
-    from benchmarks.common import finish
-
-    cases = measure(args.generations)
+    cached = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)  # time every compile
+    try:
+        cases = measure(args.generations, programs)
+    finally:
+        jax.config.update("jax_enable_compilation_cache", cached)
     print(f"{'program':16s} {'trace+lower':>12s} {'XLA':>8s} {'total':>8s} {'/ fitness':>10s}")
     for name, row in cases.items():
         print(f"{name:16s} {row['trace_lower_s']:10.2f} s {row['xla_s']:6.2f} s "
               f"{row['total_s']:6.2f} s {row['per_fitness']:9.2f}x")
-    ratio = cases["run"]["total_s"] / cases["run_resumed"]["total_s"]
-    print(f"run / run_resumed: {ratio:.2f}")
-    result = {"cases": cases, "run_over_resumed": ratio, "generations": args.generations}
+    result = {"cases": cases, "generations": args.generations}
+    if "run" in cases and "run_resumed" in cases:
+        ratio = cases["run"]["total_s"] / cases["run_resumed"]["total_s"]
+        result["run_over_resumed"] = ratio
+        print(f"run / run_resumed: {ratio:.2f}")
     if args.cli:
         result["cli"] = rows = cli_wall(args.cli)
         print(f"\n{'default job, programs':22s} {'process (each run)':>28s} "
@@ -124,7 +144,7 @@ def main(argv=None) -> dict:
         a, b = (min(rows[n]["process_s"]) for n in ("one_by_one", "side_by_side"))
         result["cli_best_ratio"] = a / b
         print(f"best process time, one by one / side by side: {a / b:.2f}")
-    return finish(result, args.json)
+    return common.finish(result, args.json or common.result_path("compile-time"))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
 """Batched physics validation: a pool of CPU MuJoCo processes vs MJX (``mjx.step``, vmapped).
 
-    PYTHONPATH=. python benchmarks/physics_batch.py [--grasps 32] [--mjx-batch 64]
+    python -m benchmarks.physics_batch [--grasps 32] [--processes N] [--mjx-batch 64]
+        [--mjx-steps 50] [--skip-mjx] [--skip-cpu] [--json FILE]
 
 Measures (1) serial CPU MuJoCo hold tests per second, (2) the same on a process pool,
 (3) MJX: compile time and the time of ``--mjx-steps`` vmapped ``mjx.step`` calls for a batch of
 models with the same settings, projected to the protocol's 3100 steps per grasp
 (squeeze 100 + 6 directions x 500). MJX physics is only timed, not used for verdicts.
+
+Results: ``benchmarks/results/physics-batch_<device>.json`` (``<device>`` JAX's default device,
+which runs MJX; ``--json`` elsewhere), overwritten by the next run.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import os
 import time
 
 import numpy as np
+
+from benchmarks import common
 
 BOX = dict(size=[1.0, 2.0, 1.0], position=[0.0, 0.0, 2.6])
 
@@ -33,15 +39,18 @@ def pinch(pen=0.0, z=2.6, box_x=1.0, l1=2.0, l2=1.414, rt=0.375):
     return q
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.physics_batch",
+                                 description=__doc__.split("\n\n")[0])
     ap.add_argument("--grasps", type=int, default=32)
     ap.add_argument("--processes", type=int, default=os.cpu_count())
     ap.add_argument("--mjx-batch", type=int, default=64)
     ap.add_argument("--mjx-steps", type=int, default=50)
     ap.add_argument("--skip-mjx", action="store_true")
     ap.add_argument("--skip-cpu", action="store_true")
-    args = ap.parse_args()
+    ap.add_argument("--json", metavar="FILE",
+                    help="default: benchmarks/results/physics-batch_<device>.json")
+    args = ap.parse_args(argv)
 
     from jaxgrasp import physics as P
     from jaxgrasp.hands import salisbury_hand
@@ -51,25 +60,34 @@ def main() -> None:
     rng = np.random.default_rng(0)
     grasps = [(hand, box, pinch(pen=0.02) + rng.normal(0, 0.03, (3, 3)))
               for _ in range(args.grasps)]
-    print(f"cpus={os.cpu_count()}  mujoco steps/grasp="
-          f"{10 * 10 + 6 * 500}")
+    steps = 10 * 10 + 6 * 500
+    result = {"settings": {k: v for k, v in vars(args).items() if k != "json"},
+              "mujoco_steps_per_grasp": steps}
+    print(f"cpus={os.cpu_count()}  mujoco steps/grasp={steps}")
 
-    if args.skip_cpu:
-        grasps = grasps[:1] * args.grasps
-    t = time.perf_counter()
-    serial = [] if args.skip_cpu else P.validate_many(grasps, processes=1)
-    ts = time.perf_counter() - t
-    print(f"serial CPU MuJoCo: {len(grasps) / ts:.1f} grasps/s ({ts / len(grasps) * 1e3:.1f} "
-          f"ms/grasp); held {sum(r.success for r in serial)}/{len(grasps)}")
     if not args.skip_cpu:
+        t = time.perf_counter()
+        serial = P.validate_many(grasps, processes=1)
+        ts = time.perf_counter() - t
+        held = sum(r.success for r in serial)
+        print(f"serial CPU MuJoCo: {len(grasps) / ts:.1f} grasps/s ({ts / len(grasps) * 1e3:.1f} "
+              f"ms/grasp); held {held}/{len(grasps)}")
         t = time.perf_counter()
         pooled = P.validate_many(grasps, processes=args.processes)
         tp = time.perf_counter() - t
         print(f"pool x{args.processes} (incl. spawn): {len(grasps) / tp:.1f} grasps/s")
         assert [r.success for r in pooled] == [r.success for r in serial]
+        result["cpu"] = {"grasps": len(grasps), "held": held, "serial_s": ts,
+                         "serial_grasps_per_s": len(grasps) / ts, "pool_processes": args.processes,
+                         "pool_s": tp, "pool_grasps_per_s": len(grasps) / tp}
 
-    if args.skip_mjx:
-        return
+    if not args.skip_mjx:
+        result["mjx"] = _mjx(P, hand, box, grasps, args.mjx_batch, args.mjx_steps)
+    return common.finish(result, args.json or common.result_path("physics-batch"))
+
+
+def _mjx(P, hand, box, grasps, batch: int, steps: int) -> dict:
+    """Compile time and time per batched ``mjx.step`` of ``batch`` copies of the grasps' models."""
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -82,8 +100,7 @@ def main() -> None:
     d0 = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d0, 0)
     dx = mjx.put_data(model, d0, impl="jax")
-    B = args.mjx_batch
-    qs = jnp.asarray(np.stack([g[2] for g in grasps] * (B // len(grasps) + 1))[:B])
+    qs = jnp.asarray(np.stack([g[2] for g in grasps] * (batch // len(grasps) + 1))[:batch])
     qadr = jnp.asarray(idx.qadr.ravel())
 
     def init(qi):
@@ -92,7 +109,7 @@ def main() -> None:
     def rollout(d):
         def body(d, _):
             return mjx.step(mx, d), None
-        d, _ = jax.lax.scan(body, d, None, length=args.mjx_steps)
+        d, _ = jax.lax.scan(body, d, None, length=steps)
         return d
 
     f = jax.jit(jax.vmap(lambda qi: rollout(init(qi))))
@@ -104,11 +121,15 @@ def main() -> None:
     out = f(qs)
     jax.block_until_ready(out.qpos)
     tr = time.perf_counter() - t
-    per_step = tr / args.mjx_steps
-    proj = per_step * 3100 / B
-    print(f"MJX ({jax.default_backend()}) batch {B}: compile {tc:.1f} s, {per_step * 1e3:.2f} "
+    per_step = tr / steps
+    proj = per_step * 3100 / batch
+    z = float(out.qpos[0, idx.obj_qadr + 2])
+    print(f"MJX ({jax.default_backend()}) batch {batch}: compile {tc:.1f} s, {per_step * 1e3:.2f} "
           f"ms per batched step -> {1 / proj:.1f} grasps/s projected for 3100 steps")
-    print("MJX final object z (m, sanity):", float(out.qpos[0, idx.obj_qadr + 2]))
+    print("MJX final object z (m, sanity):", z)
+    return {"backend": jax.default_backend(), "batch": batch, "steps": steps,
+            "compile_and_first_run_s": tc, "run_s": tr, "per_batched_step_s": per_step,
+            "projected_grasps_per_s": 1 / proj, "final_object_z_m": z}
 
 
 if __name__ == "__main__":

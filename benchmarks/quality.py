@@ -44,9 +44,12 @@ compilation. The wall time per search is ``(call wall - compile time) / B``: the
 of one search in the batch (a grasp costs ``restarts`` searches: ``wall_per_grasp_s``); the
 compile time is measured with JAX's monitoring events and reported separately.
 
-Output: a Markdown table (paste it into benchmarks/RESULTS.md), one pooled summary line per
-objective, the verdict on the target (>= 90 % physics success with the best objective) and,
-with ``--json FILE``, every grasp's numbers with the machine, versions and settings.
+Output: a Markdown table (for benchmarks/RESULTS.md), one pooled summary line per objective,
+the verdict on the target (>= 90 % physics success with the best objective) and a JSON file of
+every grasp's numbers with the machine, versions and settings: ``--json FILE``, by default
+``benchmarks/results/quality[-SETTING]_<device>.json`` (:func:`result_settings`: e.g.
+``quality-hold_cpu.json`` for ``--objectives hold``, ``quality-hold-r4_h100.json`` with
+``--restarts 4`` on an H100), overwritten by the next run in that setting.
 """
 
 from __future__ import annotations
@@ -54,15 +57,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
-import json
 import math
 import os
-import platform
 import sys
 import tempfile
 import time
 
 import numpy as np
+
+from benchmarks import common
 
 PRESET_NAMES = ("long-vertical", "long-horizontal", "small")
 DEFAULT_OBJECTIVES = ("paper", "paper+epsilon")
@@ -228,41 +231,6 @@ def target_verdict(pooled: dict[str, dict]) -> tuple[str, dict]:
                       pick_physics_success=s.get("pick_physics_success"))
 
 
-# --------------------------------------------------------------------------- machine info
-def machine_info() -> dict:
-    import jax
-
-    cpu = platform.processor() or ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    dev = jax.devices()[0]
-    return dict(cpu_model=cpu, cpu_count=os.cpu_count(), platform=platform.platform(),
-                python=sys.version.split()[0], jax_backend=jax.default_backend(),
-                device_kind=str(dev.device_kind), device_count=jax.device_count(),
-                gpu=str(dev.device_kind) if dev.platform == "gpu" else None)
-
-
-def versions() -> dict:
-    from importlib import metadata
-
-    out = {}
-    for name in ("jaxgrasp", "jax", "jaxlib", "numpy", "optax", "mujoco", "mujoco-mjx"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    import jaxgrasp
-
-    out["jaxgrasp"] = jaxgrasp.__version__
-    return out
-
-
 # --------------------------------------------------------------------------- compile timing
 class _CompileTimer:
     """Time spent tracing, lowering and compiling while active: the union of the time spans of
@@ -328,17 +296,14 @@ def _persistent_cache():
 
 # --------------------------------------------------------------------------- the benchmark
 def _config(objective, case, settings):
-    from jaxgrasp import fitness
-    from jaxgrasp.config import PRESETS, resolve
+    from jaxgrasp.config import PRESETS
 
-    flags = dict(objective=objective, size=tuple(case["size"]), position=tuple(case["position"]),
-                 euler=tuple(case["euler"]),
-                 preset=case["name"] if case["name"] in PRESETS else None,
-                 sphere_radius=settings["sphere_radius"],
-                 max_penetration=settings["max_penetration"],
-                 search=dict(generations=settings["generations"],
-                             population=settings["population"], seed=0))
-    return resolve(flags=flags, valid_weights=set(fitness.TERMS))
+    return common.grasp_config(
+        objective=objective, size=tuple(case["size"]), position=tuple(case["position"]),
+        euler=tuple(case["euler"]), preset=case["name"] if case["name"] in PRESETS else None,
+        sphere_radius=settings["sphere_radius"], max_penetration=settings["max_penetration"],
+        search=dict(generations=settings["generations"], population=settings["population"],
+                    seed=0))
 
 
 def _evaluator(problem):
@@ -373,13 +338,13 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     from jaxgrasp.evolve import run_batch
     from jaxgrasp.objects import Box, stack_boxes
     from jaxgrasp.physics import validate_many
-    from jaxgrasp.run import build, pick_held, restart_keys
+    from jaxgrasp.run import pick_held, restart_keys
 
     seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
     # the search depends on objective + settings only (and on whether every box is thick)
     thick = all(min(c.size) / 2.0 >= c.sphere_radius for c in cfgs)
-    problem, _, search = build(cfgs[0], thick_box=thick)
+    _, problem, _, search = common.grasp_setup(cfgs[0], thick_box=thick)
     boxes = [Box(size=c.size, position=c.position, rotation=c.rotation()) for c in cfgs]
     # [seeds * k]: seed-major, then the k restarts of a seed (k = 1: jax.random.key(seed))
     seed_keys = jnp.concatenate([restart_keys(s, k) for s in range(seeds)])
@@ -507,7 +472,9 @@ def parser() -> argparse.ArgumentParser:
                    help="'all': one run_batch call per objective (default); 'case': one per case")
     p.add_argument("--quick", action="store_true",
                    help="tiny settings: 2 seeds, 2 random boxes, 60 generations, population 60")
-    p.add_argument("--json", metavar="FILE", help="write every grasp's numbers here")
+    p.add_argument("--json", metavar="FILE",
+                   help="write every grasp's numbers here (default: benchmarks/results/"
+                   "quality[-SETTING]_DEVICE.json, see the module docstring)")
     return p
 
 
@@ -587,42 +554,37 @@ def main(argv=None) -> int:
     for o in results:
         print(summary_line(o, pooled[o]))
     print(verdict)
-    info = machine_info()
-    print(f"machine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax device "
-          f"{info['device_kind']}; total {total:.0f} s")
+    info = common.machine_info()
+    print(f"machine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax devices "
+          f"{', '.join(info['devices'])}; total {total:.0f} s")
 
-    if args.json:
+    path = args.json or common.result_path("quality", *result_settings(objectives, settings))
+    if path:
         doc = dict(
             benchmark="benchmarks.quality", started_utc=started,
             finished_utc=datetime.datetime.now(datetime.UTC).isoformat(
                 timespec="seconds"),
             total_wall_s=total, argv=list(sys.argv[1:] if argv is None else argv),
-            machine=info, versions=versions(), settings=settings, objectives=objectives,
+            machine=info, versions=common.package_versions(), settings=settings,
+            objectives=objectives,
             cases=cases, target=target, summary=dict(per_case=per_case, pooled=pooled),
             table_markdown=format_table(rows),
             runs={o: {k: v for k, v in r.items() if k != "grasps"} for o, r in results.items()},
             grasps=[g for r in results.values() for g in r["grasps"]])
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(_clean(doc), f, indent=1, allow_nan=False)
-        os.replace(tmp, args.json)
-        print(f"wrote {args.json}")
+        common.write_json(path, doc)
+        print(f"wrote {path}")
     return 0
 
 
-def _clean(x):
-    """JSON-safe copy: NaN/inf -> None, tuples -> lists, numpy scalars -> Python numbers."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    return x
+def result_settings(objectives: list[str], settings: dict) -> list[str]:
+    """The setting part of the default result file's name: the objectives unless they are the
+    default ones, ``r<K>`` for ``K > 1`` restarts, ``quick`` for ``--quick``."""
+    out = [] if tuple(objectives) == DEFAULT_OBJECTIVES else list(objectives)
+    if settings["restarts"] > 1:
+        out.append(f"r{settings['restarts']}")
+    if settings["quick"]:
+        out.append("quick")
+    return out
 
 
 if __name__ == "__main__":

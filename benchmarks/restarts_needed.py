@@ -11,7 +11,10 @@ that hold, pooled over cases, with a 95 % Wilson interval, and next to it the es
 ``1 - (1 - p_c)^K`` from each case's per-restart hold rate ``p_c``, averaged over cases (the
 independence model; it also covers K the data cannot be regrouped into).
 
-Nothing here runs a search: every verdict comes from the input file.
+Nothing here runs a search: every verdict comes from the input file, so the analysis is
+reproducible from it. Results: ``benchmarks/results/restarts-needed[-OBJECTIVE]_<device>.json``
+(the objective unless it is ``hold``; ``<device>`` the one the input was measured on; ``--json``
+elsewhere), overwritten by the next analysis.
 """
 
 from __future__ import annotations
@@ -21,7 +24,10 @@ import json
 import sys
 from collections import defaultdict
 
+from benchmarks import common
 from benchmarks.quality import wilson
+
+DEFAULT_OBJECTIVE = "hold"
 
 
 def restart_verdicts(doc: dict, objective: str) -> dict[str, dict[int, list[bool]]]:
@@ -108,8 +114,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.restarts_needed",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("result", help="a benchmarks.quality JSON written with --restarts >= 2")
-    p.add_argument("--objective", default="hold", help="objective to analyse (default hold)")
-    p.add_argument("--json", metavar="FILE", help="write the table's numbers here")
+    p.add_argument("--objective", default=DEFAULT_OBJECTIVE,
+                   help=f"objective to analyse (default {DEFAULT_OBJECTIVE})")
+    p.add_argument("--json", metavar="FILE",
+                   help="write the table's numbers here (default: see the module docstring)")
     args = p.parse_args(argv)
     try:
         with open(args.result) as f:
@@ -123,10 +131,20 @@ def main(argv=None) -> int:
           f"per case, {len(result['per_restart_hold_rate'])} cases; --pick physics success "
           f"by number of restarts (groups of pooled seeds):")
     print(format_table(result))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+    path = args.json or common.result_path(
+        "restarts-needed", "" if args.objective == DEFAULT_OBJECTIVE else args.objective,
+        device=source_device(doc))
+    common.write_json(path, result)
+    print(f"wrote {path}")
     return 0
+
+
+def source_device(doc: dict) -> str:
+    """The device part of the name of the result file that ``doc`` (a quality JSON) was
+    measured on: ``cpu`` or the GPU's short name."""
+    machine = doc.get("machine") or {}
+    kind = machine.get("gpu_name") or machine.get("gpu")
+    return (common.short_device_name(kind) or "gpu") if kind else "cpu"
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@
 
 Every case uses the paper's full fitness (sphere area, triangle area, angle spread, contact
 planes, raccoon angle and every feasibility rule) of the Salisbury hand and the long box
-(``jaxgrasp.run.build(resolve())``: the CLI's default Example-1 setup). Cases:
+(``benchmarks.common.grasp_setup()``: the CLI's default Example-1 setup). Cases:
 
 1. ``paper``: one search, population 400, ``--paper-generations`` generations (5000).
 2. ``fitness``: the fitness alone, vmapped over populations ``--populations``.
@@ -29,14 +29,15 @@ Wall times are medians of ``--repeats`` runs after a warm-up run (fewer when a c
 Peak memory: the largest resident set size sampled during the case (process-wide), the
 process's ``ru_maxrss`` after it and, on a GPU, ``memory_stats()['peak_bytes_in_use']``
 (a process-wide high-water mark as well).
+
+Results: ``benchmarks/results/throughput_<device>.json`` (``throughput-quick_<device>.json``
+with ``--quick``; ``--tiny`` writes only to ``--json``), ``<device>`` ``cpu`` or the GPU's
+short name (``h100``); each run overwrites its file.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import os
 import sys
 import time
 
@@ -71,7 +72,8 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="CI-sized settings (see --help)")
     p.add_argument("--tiny", action="store_true",
                    help="seconds-long smoke-test settings (implies --quick)")
-    p.add_argument("--json", metavar="FILE", help="write the results as JSON here")
+    p.add_argument("--json", metavar="FILE",
+                   help="write the results as JSON here (default: see the module docstring)")
     p.add_argument("--cases", default="paper,fitness,batch",
                    help="comma-separated subset of paper,fitness,batch")
     p.add_argument("--paper-generations", type=int)
@@ -109,15 +111,6 @@ def parse_args(argv=None):
 
 
 # ---------------------------------------------------------------------------------------------
-def _setup():
-    from jaxgrasp.config import resolve
-    from jaxgrasp.run import build
-
-    cfg = resolve()
-    problem, box, search = build(cfg)
-    return cfg, problem, box, search
-
-
 def _ga_config(cfg, search):
     from benchmarks.numpy_baseline import GAConfig
 
@@ -521,7 +514,7 @@ def main(argv=None) -> dict:
 
     from benchmarks import numpy_baseline as nb
 
-    cfg, problem, box, search = _setup()
+    cfg, problem, box, search = common.grasp_setup()
     pb = nb.make_problem(problem, box, dtype=np.dtype(args.numpy_dtype).type)
     ga = _ga_config(cfg, search)
     is_gpu = jax.default_backend() == "gpu"
@@ -583,26 +576,12 @@ def main(argv=None) -> dict:
             "The machine may be shared: see machine.load_average_at_start.",
         ],
     }
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            json.dump(_jsonable(out), f, indent=2)
-        print(f"\nwrote {args.json}")
+    path = args.json or (None if args.mode == "tiny" else common.result_path(
+        "throughput", "quick" if args.mode == "quick" else ""))
+    if path:
+        common.write_json(path, out)
+        print(f"\nwrote {path}")
     return out
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 if __name__ == "__main__":

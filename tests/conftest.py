@@ -1,6 +1,6 @@
 """Test options: slow checks run only with --runslow; GPU checks only where a GPU is present.
 
-The session shares one persistent XLA compilation cache (a temporary directory, unless JAX
+A test run shares one persistent XLA compilation cache (a temporary directory, unless JAX
 already has one): the CLI tests build a new ``GeneticSearch`` (new ``jax.jit`` functions) per
 run, and with the cache equal programs compile once. Under pytest-xdist (``-n``) the
 controller makes the directory and its workers inherit it through ``JAXGRASP_TEST_XLA_CACHE``,
@@ -47,7 +47,7 @@ def pytest_unconfigure(config):
 # The longest files (XLA compilation, end-to-end runs), run first: under ``--dist loadfile``
 # the two workers then end together instead of one of them starting test_run.py last.
 LONGEST_FIRST = ("test_run.py", "test_notebooks.py", "test_baselines.py", "test_evolve.py",
-                 "test_fitness.py", "test_metrics.py", "test_problem.py")
+                 "test_fitness.py", "test_metrics.py", "test_problem.py", "test_benchmarks.py")
 
 
 def pytest_collection_modifyitems(config, items):

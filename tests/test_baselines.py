@@ -7,16 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks import common, throughput
 from benchmarks import numpy_baseline as nb
-from benchmarks import throughput
 from jaxgrasp import fitness as fit
-from jaxgrasp.config import resolve
-from jaxgrasp.run import build
 
 
 @pytest.fixture(scope="module")
 def setup():
-    problem, box, search = build(resolve())
+    _, problem, box, search = common.grasp_setup()
     return problem, box, search
 
 

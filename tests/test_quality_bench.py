@@ -95,6 +95,14 @@ def test_quick_run_json(tmp_path, capsys):
     assert pooled["n"] == 4 and 0 <= pooled["physics_success"] <= 1
 
 
+def test_default_result_file_names():
+    s = dict(restarts=1, quick=False)
+    assert quality.result_settings(list(quality.DEFAULT_OBJECTIVES), s) == []
+    assert quality.result_settings(["hold"], s) == ["hold"]
+    assert quality.result_settings(["hold"], dict(restarts=4, quick=True)) == [
+        "hold", "r4", "quick"]
+
+
 def test_bad_arguments():
     assert quality.main(["--objectives", "nope"]) == 2
     assert quality.main(["--presets", "", "--random-boxes", "0"]) == 2

@@ -52,3 +52,17 @@ def test_cli(tmp_path, capsys):
     assert rn.main([str(src), "--objective", "nope"]) == 2
     assert "no grasps of objective" in capsys.readouterr().err
     assert rn.main([str(tmp_path / "missing.json")]) == 2
+
+
+def test_result_file_is_named_after_the_input_device(tmp_path, monkeypatch):
+    from benchmarks import common
+
+    monkeypatch.setattr(common, "RESULTS_DIR", str(tmp_path))
+    doc = dict(_doc(), machine={"jax_backend": "gpu", "gpu_name": "NVIDIA H100 80GB HBM3"})
+    src = tmp_path / "q.json"
+    src.write_text(json.dumps(doc))
+    assert rn.main([str(src)]) == 0
+    assert json.loads((tmp_path / "restarts-needed_h100.json").read_text())["rows"]
+    src.write_text(json.dumps(_doc()))  # no machine: measured on a CPU
+    assert rn.main([str(src), "--objective", "paper"]) == 0
+    assert (tmp_path / "restarts-needed-paper_cpu.json").exists()

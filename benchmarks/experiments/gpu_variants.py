@@ -1,9 +1,10 @@
 """Engine and fitness variants side by side on one device, and where a generation's time goes.
 
-    python -m benchmarks.gpu_variants --variants base nostore refill-matmul [--json out.json]
-    python -m benchmarks.gpu_variants --profile [--batch 128] [--json prof.json]
+    python -m benchmarks.experiments.gpu_variants --variants base nostore [--json out.json]
+    python -m benchmarks.experiments.gpu_variants --profile [--batch 128] [--json prof.json]
 
-Made for the GPU (one call of the device tool measures everything); it runs anywhere.
+An untested investigation (see README.md here): the variants patch private internals of
+jaxgrasp, so a change of those internals may break it. Made for a GPU; it runs anywhere.
 
 Variants: each runs in its own Python process, because it patches jaxgrasp before the first
 trace. Each times the paper run (default config: 400 x 5000, best of 3 after a compile run)
@@ -17,14 +18,13 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
   and kinematics written as a chain of elementwise operations (no reduction kernels).
 * ``nostore``: ``kinematics.store_once`` as the identity: the joint sines and cosines and the
   box-frame fingertip centres and directions are recomputed inside the kernels that read
-  them instead of stored first (4 kernels of a generation on an H100, 14 % of its time).
+  them instead of stored first.
 * ``nobarrier``: the fitness's optimization barrier (the sphere area's per-finger operands,
   stored once for XLA:CPU) as the identity.
-* ``refill-scatter`` / ``refill-comparison`` / ``refill-matmul``: the compaction of
-  infeasible slots (``evolve._refill_sources``) by that form (``evolve._refill_by_*``) on
-  every platform: a cumulative sum and a scatter (the CPU's form), two ``[N, N]``
-  comparison-sums (the GPU's form), a 0/1 matrix product and a binary search (the
-  candidate).
+* ``refill-scatter`` / ``refill-comparison``: the compaction of infeasible slots
+  (``evolve._compaction``) by that form (``evolve._refill_by_*``) on every platform: a
+  cumulative sum and a scatter (the CPU's form) or two ``[N, N]`` comparison-sums (the GPU's
+  form).
 
 ``a+b`` combines variants. ``--chunk C`` runs the batch in chunks of ``C`` searches;
 ``--generations 0`` skips the paper run.
@@ -49,7 +49,7 @@ import tempfile
 import time
 
 VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "nobarrier", "refill-scatter",
-            "refill-comparison", "refill-matmul")
+            "refill-comparison")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 
 
@@ -128,13 +128,7 @@ def _apply(variant: str) -> int:
         form = getattr(evolve, "_refill_by_" + variant.split("-", 1)[1], None)
         if form is None:
             raise SystemExit(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
-
-        def refill_sources(ok):
-            src, count = form(ok)
-            i = jnp.arange(ok.shape[0], dtype=jnp.int32)
-            return jnp.where(ok | (count == 0), i, src), count
-
-        evolve._refill_sources = refill_sources
+        evolve._compaction = form
     elif variant not in ("base", "cmdbuf"):
         raise SystemExit(f"unknown variant {variant!r}; known: {', '.join(VARIANTS)}")
     return 1
@@ -147,12 +141,10 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int,
 
     import jax
 
-    from benchmarks.common import time_repeats
+    from benchmarks.common import grasp_setup, time_repeats
     from jaxgrasp import evolve
-    from jaxgrasp.config import resolve
-    from jaxgrasp.run import build
 
-    _, box, search = build(resolve())
+    _, _, box, search = grasp_setup()
     if unroll > 1:
         search = evolve.GeneticSearch(search.fitness, search.lower, search.upper,
                                       **{**dataclasses.asdict(search.config), "unroll": unroll})
@@ -207,11 +199,10 @@ def profile(batch: int, variant: str = "base", chunk: int | None = None) -> dict
     _apply(variant)
     import jax
 
+    from benchmarks.common import grasp_setup
     from jaxgrasp import evolve
-    from jaxgrasp.config import resolve
-    from jaxgrasp.run import build
 
-    _, box, search = build(resolve())
+    _, _, box, search = grasp_setup()
     cases = {"paper": (200, lambda g: search.run(jax.random.key(1), g, box).best_fitness)}
     if batch:
         keys = jax.random.split(jax.random.key(3), batch)
@@ -238,7 +229,7 @@ def profile(batch: int, variant: str = "base", chunk: int | None = None) -> dict
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu_variants",
+    p = argparse.ArgumentParser(prog="python -m benchmarks.experiments.gpu_variants",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("--variants", nargs="+", default=["base"],
                    help=f"from: {', '.join(VARIANTS)} (default base)")
@@ -266,7 +257,7 @@ def main(argv=None) -> dict:
             env = dict(os.environ)
             if variant == "cmdbuf":
                 env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + CMDBUF_FLAGS).strip()
-            cmd = [sys.executable, "-m", "benchmarks.gpu_variants", "--child", variant,
+            cmd = [sys.executable, "-m", "benchmarks.experiments.gpu_variants", "--child", variant,
                    "--generations", str(args.generations), "--batch", str(args.batch),
                    "--batch-generations", str(args.batch_generations)]
             if args.chunk:

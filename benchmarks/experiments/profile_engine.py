@@ -1,6 +1,9 @@
 """What one generation of the GA engine costs: compiled ops per ``lax.scan`` iteration and time.
 
-    python -m benchmarks.profile_engine [--baseline main] [--json out.json]
+    python -m benchmarks.experiments.profile_engine [--baseline main] [--json out.json]
+
+An untested investigation (see README.md here): it loads private parts of ``jaxgrasp.evolve``
+(of the working tree and of a git revision), so a change of those may break it.
 
 For the paper's settings (``jaxgrasp.config`` defaults: population 400, 2 elites, tournament 3,
 subtree crossover, Gaussian mutation with an optax schedule, reflection; 796 evaluations per
@@ -14,8 +17,8 @@ engine:
   loop bodies counted once. On a GPU each is (at least) one kernel launch, so this count is the
   latency proxy for a small population; ``fusions`` is the part of it that is ``fusion``.
   ``ops/gen, GPU path``: the same count with the engine's non-CPU code paths (``lax.
-  platform_dependent`` branches for GPU/TPU), compiled for the CPU: a proxy only, XLA:GPU fuses
-  differently.
+  platform_dependent`` branches for GPU/TPU, chosen by ``evolve._platform_forms``), compiled
+  for the CPU: a proxy only, XLA:GPU fuses differently.
 * ``flops/gen``, ``bytes/gen``: XLA's ``cost_analysis()`` of the compiled run; it counts a loop
   body once, whatever the trip count, so this is about one generation (plus the setup).
 * ``wall us/gen``: wall time per generation, the minimum (and median) over ``--repeats`` timed
@@ -126,25 +129,21 @@ def loop_ops(hlo: str, generations: int | None = None) -> dict:
 
 def _gpu_path_ops(mod, search, fn, key, state, args):
     """Loop ops with the engine's non-CPU code paths (what a GPU runs), compiled for the CPU."""
-    if not hasattr(mod, "_FORCE_BRANCH"):
+    if not hasattr(mod, "_platform_forms"):
         return None
-    mod._FORCE_BRANCH = "default"
-    try:
+    with mod._platform_forms("default"):
         s = mod.GeneticSearch(search.fitness, search.lower, search.upper,
                               **{f.name: getattr(search.config, f.name)
                                  for f in dataclasses.fields(search.config)})
         g = jax.jit(lambda k, st, *a: s.run(k, 7, *a, state=st))
         return loop_ops(g.lower(key, state, *args).compile().as_text(), 7)["ops"]
-    finally:
-        mod._FORCE_BRANCH = None
 
 
 def paper_config() -> dict:
-    """The search settings ``jaxgrasp.run.build`` uses by default, as GeneticSearch kwargs."""
-    from jaxgrasp.config import resolve
-    from jaxgrasp.run import build
+    """The search settings of the CLI's default job, as GeneticSearch kwargs."""
+    from benchmarks.common import grasp_setup
 
-    _, _, search = build(resolve())
+    *_, search = grasp_setup()
     return {f.name: getattr(search.config, f.name) for f in dataclasses.fields(search.config)}
 
 

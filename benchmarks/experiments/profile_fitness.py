@@ -1,6 +1,9 @@
 """Where the grasp fitness spends its time: ``jit(vmap(problem.fitness))`` and each part alone.
 
-    PYTHONPATH=. python benchmarks/profile_fitness.py [--batch 796 40000] [--repeats 200]
+    python -m benchmarks.experiments.profile_fitness [--batch 796 40000] [--repeats 200]
+
+An untested investigation (see README.md here): it copies the engine's private way of
+evaluating a population, so it may drift from the engine.
 
 Times the full default :class:`~jaxgrasp.problem.GraspProblem` fitness (with the
 ``FitnessParams.thick_box`` promise the CLI makes for this box) on random genomes

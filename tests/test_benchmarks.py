@@ -1,0 +1,72 @@
+"""The benchmarks' shared helpers, and the smallest settings of compile_time and physics_batch
+(throughput, quality and restarts_needed: test_baselines.py, test_quality_bench.py,
+test_restarts_needed.py)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import common
+
+
+@pytest.mark.parametrize("kind, short", [
+    ("NVIDIA H100 80GB HBM3", "h100"), ("NVIDIA H200", "h200"), ("NVIDIA A100-SXM4-40GB", "a100"),
+    ("Tesla V100-SXM2-16GB", "v100"), ("NVIDIA GeForce RTX 4090", "rtx4090"), ("TPU v4", "tpuv4"),
+    ("NVIDIA L4", "l4"),
+])
+def test_short_device_names(kind, short):
+    assert common.short_device_name(kind) == short
+
+
+def test_result_paths_and_json(tmp_path, monkeypatch):
+    import jax
+
+    monkeypatch.setattr(common, "RESULTS_DIR", str(tmp_path / "results"))
+    if jax.default_backend() == "cpu":
+        assert common.device_name() == "cpu"
+    assert common.result_path("throughput").endswith(
+        f"/results/throughput_{common.device_name()}.json")
+    assert common.result_path("quality", "hold", "r4", device="h100").endswith(
+        "/results/quality-hold-r4_h100.json")
+    assert common.result_path("throughput", "", device="h200").endswith("/throughput_h200.json")
+    path = common.result_path("x")
+    doc = {"a": (1, np.float32(2.5)), "b": math.nan, "c": np.arange(2), "d": np.bool_(True)}
+    common.write_json(path, doc)
+    assert json.loads(open(path).read()) == {"a": [1, 2.5], "b": None, "c": [0, 1], "d": True}
+    common.write_json(path, {"a": 1})  # overwritten by the next run
+    assert json.loads(open(path).read()) == {"a": 1}
+
+
+def test_compile_time_smallest_setting(tmp_path):
+    from benchmarks import compile_time
+
+    out = tmp_path / "c.json"
+    result = compile_time.main(["--generations", "1", "--programs", "fitness,run",
+                                "--json", str(out)])
+    assert set(result["cases"]) == {"fitness", "run"}
+    doc = json.loads(out.read_text())
+    assert doc["cases"]["fitness"]["per_fitness"] == 1.0
+    assert doc["cases"]["run"]["total_s"] > 0 and doc["versions"]["jax"]
+    with pytest.raises(SystemExit):
+        compile_time.main(["--programs", "nope"])
+
+
+def test_physics_batch_smallest_setting(tmp_path):
+    from benchmarks import physics_batch
+
+    out = tmp_path / "p.json"
+    result = physics_batch.main(["--grasps", "2", "--processes", "1", "--skip-mjx",
+                                 "--json", str(out)])
+    assert result["cpu"]["grasps"] == 2 and 0 <= result["cpu"]["held"] <= 2
+    assert json.loads(out.read_text())["cpu"]["pool_grasps_per_s"] > 0
+
+
+@pytest.mark.slow
+def test_physics_batch_mjx_smallest_setting(tmp_path):
+    from benchmarks import physics_batch
+
+    result = physics_batch.main(["--grasps", "2", "--skip-cpu", "--mjx-batch", "2",
+                                 "--mjx-steps", "2", "--json", str(tmp_path / "p.json")])
+    assert result["mjx"]["batch"] == 2 and result["mjx"]["projected_grasps_per_s"] > 0
