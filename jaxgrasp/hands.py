@@ -3,19 +3,27 @@
 Frames and conventions
 ----------------------
 * Units: inches and radians.
-* Hand frame: the palm is the plane ``z = 0``, the palm normal is ``+z`` and the fingers
-  reach towards ``+z``.
-* Every finger is a serial chain of ``J`` revolute joints starting at its *base frame*
+* Hand frame: any; a hand declares its palm as convex solids (``palm_planes``) that no link
+  may enter.  The Salisbury hand's palm is the half-space ``z <= 0`` (its fingers reach
+  towards ``+z``).
+* Kinematic tree: the fingers are serial chains branching off the palm (the root).
+  Finger ``f`` is a chain of ``J`` revolute joints starting at its *base frame*
   (position ``base_positions[f]``, orientation ``base_rotations[f]``, hand-from-base).
   Joint ``j`` sits at ``joint_offsets[f, j]`` and turns about the unit axis
   ``joint_axes[f, j]``, both expressed in the frame of link ``j - 1`` (link ``-1`` is the
   base frame).  The fingertip centre is ``tip_offset[f]`` in the frame of the last link.
   See :func:`jaxgrasp.kinematics.forward_kinematics` for the chain formula.
-* All fingers have the same number of joints ``J``.  A finger with fewer joints is
-  modelled by padding it with zero-range joints (``lower == upper == 0``, zero offset).
-* Links are capsules of radius ``link_radius`` around the segment from joint ``j`` to
-  joint ``j + 1`` (the last one ends at the fingertip centre); the fingertip is a sphere of
-  radius ``fingertip_radius`` around the fingertip centre.
+* All fingers have the same number of joints ``J`` (arrays, not ragged lists, so that the
+  fingers are one vectorised chain).  :func:`hand_from_fingers` pads a finger with fewer
+  joints at its start with fixed joints (``lower == upper == 0``) placed at the first real
+  joint, so the padded links have zero length and add no capsule.
+* Links are capsules of radius ``link_radius[f, j]`` around the segment from joint ``j`` to
+  joint ``j + 1`` (the last one ends at the fingertip centre); the fingertip of finger ``f``
+  is a sphere of radius ``fingertip_radius[f]`` around the fingertip centre.  Either radius
+  may be stored as a scalar shared by all (the Salisbury hand's are).
+* Roles (:class:`FingerRoles`): which finger is the thumb and which are the opposing
+  fingers.  The paper's layout rules and the default triangle use them; a hand without
+  roles gets only the rules that need none.
 
 Default hand: Salisbury (Stanford/JPL) hand
 -------------------------------------------
@@ -46,26 +54,65 @@ Positive flexion turns the finger from ``+z`` towards its flexion direction (a r
 about the local ``+y`` axis takes ``+z`` towards ``+x``).  With all joints at zero every
 digit points straight up: finger 1's tip is at ``(-1, 0.75, 3.414)``.  The yaw and the
 proximal joint share one point (the joint offset of the proximal joint is zero), so the
-first capsule of every finger is a point at its base.
+first capsule of every finger is a point at its base.  Roles: fingers 0 and 1, thumb 2.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import NamedTuple
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "FingerRoles",
     "Hand",
+    "Finger",
     "make_hand",
+    "hand_from_fingers",
     "salisbury_hand",
+    "fingertip_radii",
+    "link_radii",
     "HANDS",
     "get_hand",
     "rot_z",
+    "PALM_BELOW_Z0",
 ]
+
+
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class FingerRoles:
+    """Declared roles of a hand's fingers (static: no arrays, kept by every ``tree_map``).
+
+    Attributes:
+        thumb: index of the thumb, or ``None`` (no thumb declared).
+        fingers: indices of the fingers that oppose the thumb, in the paper's order
+            (finger 1 first, then finger 2, ...); empty when none are declared.
+    """
+
+    thumb: int | None = None
+    fingers: tuple[int, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "fingers", tuple(int(f) for f in self.fingers))
+        if self.thumb is not None:
+            object.__setattr__(self, "thumb", int(self.thumb))
+
+    @property
+    def triangle(self) -> tuple[int, int, int] | None:
+        """``(finger 1, finger 2, thumb)`` of the paper's rules, or ``None`` when the roles do
+        not declare a thumb and two fingers."""
+        if self.thumb is None or len(self.fingers) < 2:
+            return None
+        return self.fingers[0], self.fingers[1], self.thumb
+
+
+#: ``palm_planes`` of a palm that is the half-space ``z <= 0`` of the hand frame.
+PALM_BELOW_Z0 = np.array([[[0.0, 0.0, 1.0, 0.0]]])
 
 
 class Hand(NamedTuple):
@@ -80,8 +127,13 @@ class Hand(NamedTuple):
         tip_offset: ``[F, 3]`` fingertip centre in the frame of link ``J - 1``, in.
         lower: ``[F, J]`` lower joint limits, rad.
         upper: ``[F, J]`` upper joint limits, rad.
-        link_radius: ``[]`` capsule radius of every link, in.
-        fingertip_radius: ``[]`` fingertip sphere radius, in.
+        link_radius: ``[F, J]`` or ``[]`` (shared) capsule radius of each link, in.
+        fingertip_radius: ``[F]`` or ``[]`` (shared) fingertip sphere radius, in.
+        palm_planes: ``[P, K, 4]`` the palm as ``P`` convex solids, each the intersection of
+            ``K`` half-spaces ``n . x <= d`` (rows ``(n_x, n_y, n_z, d)``, ``n`` the unit
+            outward normal, hand frame, in); ``P = 0``: no palm.  A padded row
+            ``(0, 0, 0, -1)`` never bounds a solid.
+        roles: :class:`FingerRoles` (static).
     """
 
     base_positions: jax.Array
@@ -93,6 +145,8 @@ class Hand(NamedTuple):
     upper: jax.Array
     link_radius: jax.Array
     fingertip_radius: jax.Array
+    palm_planes: Any = np.zeros((0, 1, 4))
+    roles: FingerRoles = FingerRoles()
 
     @property
     def num_fingers(self) -> int:
@@ -103,6 +157,18 @@ class Hand(NamedTuple):
     def num_joints(self) -> int:
         """``J``, the number of joints per finger."""
         return self.lower.shape[-1]
+
+
+def fingertip_radii(hand: Hand) -> jax.Array:
+    """``[F]`` fingertip radius of every finger, in."""
+    r = jnp.asarray(hand.fingertip_radius)
+    return jnp.broadcast_to(r, r.shape[:-1] + (hand.num_fingers,)) if r.ndim == 0 else r
+
+
+def link_radii(hand: Hand) -> jax.Array:
+    """``[F, J]`` capsule radius of every link, in."""
+    r = jnp.asarray(hand.link_radius)
+    return jnp.broadcast_to(r, hand.lower.shape) if r.ndim == 0 else r
 
 
 def rot_z(angle: float) -> np.ndarray:
@@ -123,6 +189,8 @@ def make_hand(
     upper,
     link_radius,
     fingertip_radius,
+    palm_planes=None,
+    roles: FingerRoles | None = None,
     dtype=jnp.float32,
 ) -> Hand:
     """Build and validate a :class:`Hand` from array-likes (general constructor).
@@ -130,11 +198,15 @@ def make_hand(
     Axes are normalised to unit length; shapes are checked (``F`` fingers, ``J`` joints):
     ``base_positions [F, 3]``, ``base_rotations [F, 3, 3]`` (orthonormal),
     ``joint_axes [F, J, 3]`` (non-zero), ``joint_offsets [F, J, 3]``, ``tip_offset [F, 3]``,
-    ``lower, upper [F, J]`` (``lower <= upper``), radii scalar ``>= 0``.
+    ``lower, upper [F, J]`` (``lower <= upper``), ``link_radius`` ``[]`` or ``[F, J]`` and
+    ``fingertip_radius`` ``[]`` or ``[F]`` (``>= 0``; a scalar stays a scalar),
+    ``palm_planes [P, K, 4]`` (default none; normals normalised), ``roles`` valid finger
+    indices (default none declared).
 
     Raises:
         ValueError: on a bad shape, a zero axis, a non-orthonormal base rotation, a
-            non-finite value, ``lower > upper`` or a negative radius.
+            non-finite value, ``lower > upper``, a negative radius, a zero palm normal or a
+            role index out of range.
     """
     bp = np.asarray(base_positions, dtype=np.float64)
     br = np.asarray(base_rotations, dtype=np.float64)
@@ -145,6 +217,8 @@ def make_hand(
     hi = np.asarray(upper, dtype=np.float64)
     lr = np.asarray(link_radius, dtype=np.float64)
     fr = np.asarray(fingertip_radius, dtype=np.float64)
+    palm = np.zeros((0, 1, 4)) if palm_planes is None else np.asarray(palm_planes, np.float64)
+    roles = FingerRoles() if roles is None else roles
     if lo.ndim != 2:
         raise ValueError(f"lower must have shape [F, J], got {lo.shape}")
     f, j = lo.shape
@@ -155,8 +229,8 @@ def make_hand(
         "joint_offsets": (off, (f, j, 3)),
         "tip_offset": (tip, (f, 3)),
         "upper": (hi, (f, j)),
-        "link_radius": (lr, ()),
-        "fingertip_radius": (fr, ()),
+        "link_radius": (lr, () if lr.ndim == 0 else (f, j)),
+        "fingertip_radius": (fr, () if fr.ndim == 0 else (f,)),
     }
     for name, (arr, shape) in expected.items():
         if arr.shape != shape:
@@ -174,8 +248,20 @@ def make_hand(
     err = np.abs(np.einsum("fji,fjk->fik", br, br) - np.eye(3)).max() if f else 0.0
     if err > 1e-5:
         raise ValueError("base_rotations must be orthonormal rotation matrices")
-    if lr < 0 or fr < 0:
+    if np.any(lr < 0) or np.any(fr < 0):
         raise ValueError("link_radius and fingertip_radius must be >= 0")
+    if palm.ndim != 3 or palm.shape[-1] != 4 or not np.all(np.isfinite(palm)):
+        raise ValueError(f"palm_planes must be finite with shape [P, K, 4], got {palm.shape}")
+    pn = np.linalg.norm(palm[..., :3], axis=-1)
+    padded = (pn == 0.0) & (palm[..., 3] < 0.0)
+    if np.any((pn < 1e-12) & ~padded):
+        raise ValueError("palm_planes need non-zero normals (padding rows are (0, 0, 0, -1))")
+    palm = np.where(padded[..., None], palm, palm / np.where(padded, 1.0, pn)[..., None])
+    if not isinstance(roles, FingerRoles):
+        raise ValueError(f"roles must be a FingerRoles, got {roles!r}")
+    declared = list(roles.fingers) + ([] if roles.thumb is None else [roles.thumb])
+    if any(not 0 <= i < f for i in declared) or len(set(declared)) != len(declared):
+        raise ValueError(f"roles must name distinct fingers in 0..{f - 1}, got {roles}")
     cast = lambda a: jnp.asarray(a, dtype=dtype)
     return Hand(
         base_positions=cast(bp),
@@ -187,7 +273,85 @@ def make_hand(
         upper=cast(hi),
         link_radius=cast(lr),
         fingertip_radius=cast(fr),
+        palm_planes=cast(palm),
+        roles=roles,
     )
+
+
+class Finger(NamedTuple):
+    """One finger of :func:`hand_from_fingers`: a chain of ``n`` revolute joints (any ``n``).
+
+    Attributes:
+        base_position: ``[3]`` base origin, hand frame, in.
+        joint_axes: ``[n, 3]`` joint axes (frame of the previous link).
+        joint_offsets: ``[n, 3]`` joint positions (frame of the previous link), in.
+        tip_offset: ``[3]`` fingertip centre in the frame of the last link, in.
+        lower: ``[n]`` lower limits, rad.
+        upper: ``[n]`` upper limits, rad.
+        link_radius: ``[]`` or ``[n]`` capsule radii, in.
+        fingertip_radius: ``[]`` fingertip radius, in.
+        base_rotation: ``[3, 3]`` hand-from-base rotation (default identity).
+    """
+
+    base_position: Any
+    joint_axes: Any
+    joint_offsets: Any
+    tip_offset: Any
+    lower: Any
+    upper: Any
+    link_radius: Any
+    fingertip_radius: Any
+    base_rotation: Any = np.eye(3)
+
+
+def hand_from_fingers(fingers: Sequence[Finger], palm_planes=None,
+                      roles: FingerRoles | None = None, dtype=jnp.float32) -> Hand:
+    """A :class:`Hand` from fingers with any number of joints each.
+
+    Fingers with fewer than ``J = max n`` joints are padded at their start with fixed joints
+    (range ``[0, 0]``, axis ``+z``): the first padded joint takes the finger's first joint
+    offset and the real first joint gets a zero offset, so the chain, its fingertip and its
+    capsules are unchanged (the padded links have zero length).  Their genome entries stay 0.
+
+    Raises:
+        ValueError: as :func:`make_hand`, or for an empty list or a finger without joints.
+    """
+    if not fingers:
+        raise ValueError("a hand needs at least one finger")
+    arrays = []
+    for i, fg in enumerate(fingers):
+        ax = np.asarray(fg.joint_axes, np.float64).reshape(-1, 3)
+        off = np.asarray(fg.joint_offsets, np.float64).reshape(-1, 3)
+        n = ax.shape[0]
+        if n == 0:
+            raise ValueError(f"finger {i} has no joints")
+        lr = np.broadcast_to(np.asarray(fg.link_radius, np.float64), (n,))
+        arrays.append((ax, off, np.asarray(fg.lower, np.float64).reshape(n),
+                       np.asarray(fg.upper, np.float64).reshape(n), lr))
+    j_max = max(a[0].shape[0] for a in arrays)
+    axes, offsets, lows, highs, radii = [], [], [], [], []
+    for ax, off, lo, hi, lr in arrays:
+        pad = j_max - ax.shape[0]
+        if pad:
+            first = off[:1]
+            off = np.concatenate([first, np.zeros((pad - 1, 3)), np.zeros((1, 3)), off[1:]])
+            ax = np.concatenate([np.tile([[0.0, 0.0, 1.0]], (pad, 1)), ax])
+            lo = np.concatenate([np.zeros(pad), lo])
+            hi = np.concatenate([np.zeros(pad), hi])
+            lr = np.concatenate([np.full(pad, lr[0]), lr])
+        axes.append(ax)
+        offsets.append(off)
+        lows.append(lo)
+        highs.append(hi)
+        radii.append(lr)
+    return make_hand(
+        base_positions=[fg.base_position for fg in fingers],
+        base_rotations=[fg.base_rotation for fg in fingers],
+        joint_axes=axes, joint_offsets=offsets,
+        tip_offset=[fg.tip_offset for fg in fingers],
+        lower=lows, upper=highs, link_radius=radii,
+        fingertip_radius=[float(np.asarray(fg.fingertip_radius)) for fg in fingers],
+        palm_planes=palm_planes, roles=roles, dtype=dtype)
 
 
 def salisbury_hand(
@@ -208,7 +372,7 @@ def salisbury_hand(
     1 = finger 2 at ``(finger_base_x, -finger_spacing/2, 0)``, both flexing towards ``+x``;
     2 = thumb at ``(thumb_base_x, 0, 0)`` flexing towards ``-x``.  Joint order per finger:
     yaw (about the base ``z``), proximal and distal flexion (about the link ``y``).
-    All lengths in inches, limits in radians.
+    The palm is the half-space ``z <= 0``.  All lengths in inches, limits in radians.
     """
     half = finger_spacing / 2.0
     base_positions = [[finger_base_x, half, 0.0], [finger_base_x, -half, 0.0],
@@ -228,6 +392,8 @@ def salisbury_hand(
         upper=[limits_hi] * 3,
         link_radius=link_radius,
         fingertip_radius=fingertip_radius,
+        palm_planes=PALM_BELOW_Z0,
+        roles=FingerRoles(thumb=2, fingers=(0, 1)),
     )
 
 

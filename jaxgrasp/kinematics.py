@@ -19,9 +19,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp import tracing
 from jaxgrasp.hands import Hand
+from jaxgrasp.tracing import static_value
 
-__all__ = ["Kinematics", "forward_kinematics", "axis_angle_matrix", "safe_normalize"]
+__all__ = [
+    "Kinematics",
+    "KinematicsParts",
+    "forward_kinematics",
+    "forward_kinematics_parts",
+    "kinematics_from_parts",
+    "parts_of",
+    "axis_angle_matrix",
+]
 
 
 class Kinematics(NamedTuple):
@@ -45,13 +55,6 @@ class Kinematics(NamedTuple):
     link_rotations: jax.Array
 
 
-def safe_normalize(v: jax.Array, eps: float = 1e-30) -> jax.Array:
-    """``v / |v|`` along the last axis; a zero vector stays zero (never NaN)."""
-    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
-    ok = n2 > eps
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
-
-
 def axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
     """Rodrigues rotation matrices ``[..., 3, 3]`` for unit ``axis [..., 3]``, ``angle [...]`` rad.
 
@@ -68,15 +71,6 @@ def axis_angle_matrix(axis: jax.Array, angle: jax.Array) -> jax.Array:
     s = jnp.sin(angle)[..., None, None]
     c = jnp.cos(angle)[..., None, None]
     return jnp.eye(3, dtype=k.dtype) + s * k + (1.0 - c) * k2
-
-
-def _concrete(x):
-    """``x`` as a numpy array when it is concrete (known at trace time), else ``None``."""
-    try:
-        return np.asarray(x)
-    except (TypeError, jax.errors.TracerArrayConversionError,
-            jax.errors.ConcretizationTypeError):
-        return None
 
 
 def _is_const(x) -> bool:
@@ -111,16 +105,24 @@ def _sum(terms):
     return out
 
 
-class _Parts(NamedTuple):
-    """Component form of a :class:`Kinematics` (``[F]`` arrays or numpy constants)."""
+class KinematicsParts(NamedTuple):
+    """Component form of a :class:`Kinematics`: every vector a tuple ``(x, y, z)`` of ``[F]``
+    arrays (or NumPy constants, for parts a concrete hand fixes), hand frame, in.
 
-    joints: list     # J tuples (x, y, z)
-    tips: tuple      # (x, y, z)
-    dirs: tuple      # (x, y, z)
-    rotations: list  # J nested 3 x 3 lists
+    Attributes:
+        joints: ``J`` joint positions.
+        tips: fingertip centres.
+        dirs: unit distal directions (zero for a zero-length distal link).
+        rotations: ``J`` hand-from-link rotations, each a 3 x 3 nested list.
+    """
+
+    joints: list
+    tips: tuple
+    dirs: tuple
+    rotations: list
 
 
-def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
+def forward_kinematics_parts(hand: Hand, q: jax.Array) -> KinematicsParts:
     """Forward kinematics in component form, vectorised over fingers.
 
     Every vector is a tuple of three ``[F]`` arrays and every rotation a 3 x 3 nested list
@@ -134,7 +136,7 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
     q = jnp.reshape(q, (f, j_count)).astype(dtype)
 
     def split(x, shape):
-        c = _concrete(x)
+        c = static_value(x)
         if c is not None:
             c = np.asarray(c, dtype=dtype)
             return [c[(slice(None), *idx)] for idx in np.ndindex(*shape)]
@@ -143,8 +145,8 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
     def vec(x):
         return tuple(split(x, (3,)))
 
-    axes = _concrete(hand.joint_axes)
-    sin, cos = store_once((jnp.sin(q), jnp.cos(q)), q[0, 0])
+    axes = static_value(hand.joint_axes)
+    sin, cos = tracing.store_once((jnp.sin(q), jnp.cos(q)), q[0, 0])
     r = split(hand.base_rotations, (3, 3))
     r = [r[0:3], r[3:6], r[6:9]]
     p = vec(hand.base_positions)
@@ -180,31 +182,11 @@ def _fk_parts(hand: Hand, q: jax.Array) -> _Parts:
     ok = n2 > 1e-30
     inv = 1.0 / jnp.sqrt(jnp.where(ok, n2, 1.0))
     dirs = tuple(jnp.where(ok, v * inv, 0.0) for v in d)
-    return _Parts(joints, tip, dirs, rotations)
-
-
-def store_once(values, ref):
-    """``values`` (a sequence of arrays), each computed once and stored, as a tuple.
-
-    Divides by a 1 that XLA cannot see (``1 + 0 * min(|ref|, 1)``, ``ref`` any scalar of the
-    computation): XLA duplicates cheap elementwise producers (sin and cos included) into every
-    consumer fusion, but not a division. On the CPU that recomputation cost more than the
-    store (session 4, benchmarks/RESULTS.md); on a GPU each store is a kernel of its own.
-    """
-    one = 1.0 + 0.0 * jnp.minimum(jnp.abs(ref), 1.0)
-    return tuple(v / one for v in values)
+    return KinematicsParts(joints, tip, dirs, rotations)
 
 
 def _stack3(v, f, dtype):
     return jnp.stack([jnp.broadcast_to(jnp.asarray(c, dtype), (f,)) for c in v], axis=-1)
-
-
-class _Kinematics(Kinematics):
-    """:class:`Kinematics` that also carries its component form (``_parts``, private)."""
-
-
-
-_Kinematics.__name__ = _Kinematics.__qualname__ = "Kinematics"
 
 
 def forward_kinematics(hand: Hand, q: jax.Array) -> Kinematics:
@@ -218,15 +200,19 @@ def forward_kinematics(hand: Hand, q: jax.Array) -> Kinematics:
         :class:`Kinematics`, all in the hand frame, inches.  The joint loop is a static
         Python loop over ``J`` (vectorised over fingers), so it jits and vmaps.
     """
+    return kinematics_from_parts(hand, forward_kinematics_parts(hand, q))
+
+
+def kinematics_from_parts(hand: Hand, parts: KinematicsParts) -> Kinematics:
+    """The :class:`Kinematics` arrays of a :class:`KinematicsParts`."""
     f = hand.lower.shape[0]
     dtype = hand.joint_axes.dtype
-    parts = _fk_parts(hand, q)
     joints = [_stack3(p, f, dtype) for p in parts.joints]
     tip = _stack3(parts.tips, f, dtype)
     joint_positions = jnp.stack(joints, axis=1)
     rotations = [jnp.stack([_stack3(row, f, dtype) for row in r], axis=-2)
                  for r in parts.rotations]
-    kin = _Kinematics(
+    return Kinematics(
         joint_positions=joint_positions,
         fingertips=tip,
         distal_directions=_stack3(parts.dirs, f, dtype),
@@ -234,11 +220,16 @@ def forward_kinematics(hand: Hand, q: jax.Array) -> Kinematics:
         segment_ends=jnp.stack(joints[1:] + [tip], axis=1),
         link_rotations=jnp.stack(rotations, axis=1),
     )
-    kin._parts = parts
-    return kin
 
 
-def kinematics_parts(kin: Kinematics) -> _Parts | None:
-    """Component form carried by a ``kin`` straight from :func:`forward_kinematics`, else
-    ``None`` (e.g. after ``kin._replace(...)``: then the arrays are the truth)."""
-    return getattr(kin, "_parts", None)
+def parts_of(kin: Kinematics) -> KinematicsParts:
+    """Component form of any :class:`Kinematics` (slices of its arrays)."""
+    j_count = kin.joint_positions.shape[-2]
+    comp = lambda v: (v[..., 0], v[..., 1], v[..., 2])
+    rot = lambda m: [[m[..., i, k] for k in range(3)] for i in range(3)]
+    return KinematicsParts(
+        joints=[comp(kin.joint_positions[..., j, :]) for j in range(j_count)],
+        tips=comp(kin.fingertips),
+        dirs=comp(kin.distal_directions),
+        rotations=[rot(kin.link_rotations[..., j, :, :]) for j in range(j_count)],
+    )

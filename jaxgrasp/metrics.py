@@ -2,7 +2,8 @@
 
 Contents
 --------
-* Contacts from the fingertips on an oriented box (:func:`contacts_from_box`).
+* Contacts of the fingertips on the object (:func:`grasp_contacts`, through the object
+  interface of :mod:`jaxgrasp.objects`; :func:`contacts_from_box` for raw box arrays).
 * The contact model (:class:`ContactModel`: Coulomb friction ``mu``, soft-finger torsional
   friction ``gamma``, torque scale ``L``), contact frames and the grasp matrix ``G``.
 * The Ferrari--Canny epsilon (Q1) of the grasp wrench space in a *signed* form
@@ -48,11 +49,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp.geometry import safe_normalize
+from jaxgrasp.objects import box_contacts, box_face_margins
+from jaxgrasp.units import INCHES_PER_METRE
+
 Array = jax.Array
 
-INCH_PER_METRE = 1.0 / 0.0254
 #: DexGraspBench's MuJoCo torsional friction (0.02 m, a length) in inches (= 0.787 in).
-DEXGRASPBENCH_TORSIONAL_IN = 0.02 * INCH_PER_METRE
+DEXGRASPBENCH_TORSIONAL_IN = 0.02 * INCHES_PER_METRE
 #: Default number of sampled wrench directions for the support-function Q1.
 DEFAULT_NUM_DIRECTIONS = 512
 #: Value of Q1 when no contact is active (below any one-contact value when ``L >= |p - c|``).
@@ -60,6 +64,11 @@ EMPTY_Q1 = -2.0
 
 _BIG = 1e30
 _TINY = 1e-30
+
+
+def _normalize(v: Array) -> Array:
+    """Unit vectors along the last axis; below ``|v|^2 = 1e-24`` zero."""
+    return safe_normalize(v, eps=1e-24)
 
 
 class ContactModel(NamedTuple):
@@ -100,12 +109,6 @@ def box_torque_scale(half_extents: Array) -> Array:
     return jnp.linalg.norm(jnp.asarray(half_extents, jnp.float32))
 
 
-def _safe_normalize(v: Array, axis: int = -1) -> Array:
-    n2 = jnp.sum(v * v, axis=axis, keepdims=True)
-    ok = n2 > 1e-24
-    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1.0)), v)
-
-
 def contact_frames(normals: Array) -> Array:
     """Right-handed orthonormal contact frames.
 
@@ -118,7 +121,7 @@ def contact_frames(normals: Array) -> Array:
         is the force in world coordinates.  Branch-free construction of Duff et al. (2017),
         finite for every unit normal (discontinuous only where ``n_z`` changes sign).
     """
-    n = _safe_normalize(jnp.asarray(normals, jnp.float32))
+    n = _normalize(jnp.asarray(normals, jnp.float32))
     x, y, z = n[..., 0], n[..., 1], n[..., 2]
     s = jnp.where(z >= 0.0, 1.0, -1.0)
     a = -1.0 / (s + z)
@@ -316,7 +319,7 @@ def wrench_directions(num: int = DEFAULT_NUM_DIRECTIONS, key: Array | None = Non
         return jnp.asarray(_fixed_directions(int(num), int(seed)))
     axes = jnp.concatenate([jnp.eye(6), -jnp.eye(6)])[: min(num, 12)]
     g = jax.random.normal(key, (max(num - 12, 0), 6), jnp.float32)
-    return jnp.concatenate([axes, _safe_normalize(g)], axis=0)
+    return jnp.concatenate([axes, _normalize(g)], axis=0)
 
 
 def _support_values(u, maps, model: ContactModel, active, polyhedral: bool, eps2=None):
@@ -435,7 +438,7 @@ def epsilon_quality(
             w = sgrad(u, jnp.asarray(temps)[i])
             g = w - jnp.sum(w * u, -1, keepdims=True) * u
             gn = jnp.sqrt(jnp.sum(g * g, -1, keepdims=True) + _TINY)
-            u = _safe_normalize(u - jnp.asarray(steps)[i] * g / gn)
+            u = _normalize(u - jnp.asarray(steps)[i] * g / gn)
             hn = h_of(u)
             return u, jnp.minimum(lo, jnp.min(hn))
 
@@ -472,7 +475,8 @@ def contacts_from_box(
     fingertip_radius: Array | float,
     touch_tolerance: float = 0.05,
 ):
-    """Fingertip contacts on an oriented box (self-contained; no ``objects.Box`` needed).
+    """Fingertip contacts on an oriented box given by its arrays (see
+    :func:`jaxgrasp.objects.box_contacts`).
 
     Args:
         box_center: ``[3]`` box centre, hand frame (in).
@@ -490,31 +494,8 @@ def contacts_from_box(
         continuously; inside or on the surface: minus the nearest face normal);
         ``active [F] bool``.
     """
-    c = jnp.asarray(box_center, jnp.float32)
-    R = jnp.asarray(box_rotation, jnp.float32)
-    he = jnp.asarray(half_extents, jnp.float32)
-    p = jnp.asarray(fingertips, jnp.float32)
-    q = (p - c) @ R  # local coordinates, [F, 3]
-    clamped = jnp.clip(q, -he, he)
-    d = q - clamped
-    d2 = jnp.sum(d * d, axis=-1)
-    outside = d2 > 1e-12
-    dist_out = jnp.sqrt(jnp.where(outside, d2, 1.0))
-    # Nearest face (used inside, on the surface, and as the fallback direction).
-    gap = he - jnp.abs(q)  # [F, 3], >= 0 inside
-    face = jnp.argmin(gap, axis=-1)
-    sgn = jnp.where(q >= 0.0, 1.0, -1.0)
-    onehot = jax.nn.one_hot(face, 3, dtype=jnp.float32)
-    face_n = onehot * sgn  # outward face normal, local
-    surf_in = jnp.where(onehot > 0, sgn * he, q)
-    n_out = jnp.where(outside[:, None], d / dist_out[:, None], face_n)
-    local_pt = jnp.where(outside[:, None], clamped, surf_in)
-    sdist = jnp.where(outside, dist_out, -jnp.min(gap, axis=-1))
-    points = local_pt @ R.T + c
-    normals = -(n_out @ R.T)
-    rad = jnp.broadcast_to(jnp.asarray(fingertip_radius, jnp.float32), sdist.shape)
-    active = sdist < rad + touch_tolerance
-    return points, normals, active
+    return box_contacts(box_center, box_rotation, half_extents, fingertips, fingertip_radius,
+                        touch_tolerance)
 
 
 def epsilon_term(
@@ -546,24 +527,24 @@ def grasp_isotropy_term(
 
 
 # ----------------------------------------------------------------------------- fitness terms
-# Adapters from a grasp context (jaxgrasp.fitness.GraspContext: .hand, .kin, .box) to the
-# metrics above, registered in jaxgrasp.fitness.TERMS as "epsilon" and "grasp_isotropy".
-# The contact model is DEFAULT_MODEL with the torque scale set to the box's half-diagonal and
-# the reference point at the box centre; a fingertip is a contact when it touches the box
-# (signed distance of its centre below the fingertip radius).
+# Adapters from a grasp context (jaxgrasp.fitness.GraspContext: .hand, .kin, .obj) to the
+# metrics above, the terms "epsilon" and "grasp_isotropy" of jaxgrasp.terms.  The contact
+# model is DEFAULT_MODEL with the object's torque scale (a box: its half-diagonal) and the
+# reference point at the object's centre; a fingertip is a contact when it touches the
+# object (signed distance of its centre below the fingertip radius).
 FITNESS_NUM_DIRECTIONS = 256
 FITNESS_REFINE_STARTS = 4
 FITNESS_REFINE_STEPS = 16
 
 
 def grasp_contacts(ctx):
-    """``(points [F,3], inward normals [F,3], active [F], model)`` of a grasp context."""
-    box = ctx.box
-    h = box.half_extents
-    points, normals, active = contacts_from_box(
-        box.position, box.rotation, h, ctx.kin.fingertips, ctx.hand.fingertip_radius,
-        touch_tolerance=0.0)
-    model = DEFAULT_MODEL._replace(torque_scale=box_torque_scale(h))
+    """``(points [F,3], inward normals [F,3], active [F], model)`` of a grasp context: the
+    object's :meth:`~jaxgrasp.objects.Box.fingertip_contacts` and the contact model with the
+    object's torque scale."""
+    obj = ctx.obj
+    points, normals, active = obj.fingertip_contacts(
+        ctx.kin.fingertips, ctx.hand.fingertip_radius, touch_tolerance=0.0)
+    model = DEFAULT_MODEL._replace(torque_scale=obj.torque_scale())
     return points, normals, active, model
 
 
@@ -574,7 +555,7 @@ def epsilon_from_context(ctx) -> Array:
     (``FITNESS_REFINE_STARTS`` x ``FITNESS_REFINE_STEPS``), cheaper than the defaults of
     :func:`epsilon_quality`; the error bound of this setting is in docs/metrics.md."""
     points, normals, active, model = grasp_contacts(ctx)
-    return epsilon_quality(points, normals, ctx.box.position, model,
+    return epsilon_quality(points, normals, ctx.obj.center, model,
                            wrench_directions(FITNESS_NUM_DIRECTIONS), active,
                            refine_starts=FITNESS_REFINE_STARTS,
                            refine_steps=FITNESS_REFINE_STEPS)
@@ -583,7 +564,7 @@ def epsilon_from_context(ctx) -> Array:
 def isotropy_from_context(ctx) -> Array:
     """Least singular value of the fingertip grasp matrix (the ``grasp_isotropy`` term)."""
     points, normals, active, model = grasp_contacts(ctx)
-    return grasp_isotropy_term(points, normals, active, ctx.box.position, model)
+    return grasp_isotropy_term(points, normals, active, ctx.obj.center, model)
 
 
 # ----------------------------------------------------------------------------- squeeze model
@@ -604,7 +585,7 @@ def isotropy_from_context(ctx) -> Array:
 #: The hold test's squeeze depth (``physics.ValidationConfig.squeeze_depth``), in.
 SQUEEZE_DEPTH_IN = 0.2
 #: The damping of ``physics.squeeze_targets`` (1e-3 m) in inches.
-SQUEEZE_DAMPING_IN = 1e-3 * INCH_PER_METRE
+SQUEEZE_DAMPING_IN = 1e-3 * INCHES_PER_METRE
 #: Torsion lever (in) of the soft-finger torsional stiffness (see ``squeeze_response``).
 SQUEEZE_TORSION_LEVER_IN = 0.1
 #: Active-set re-solves (fingers with a negative normal force are dropped).
@@ -667,7 +648,7 @@ def fingertip_jacobians(fingertips: Array, joint_positions: Array, joint_axes: A
     Column ``j`` of finger ``f`` is ``a_fj x (tip_f - p_fj)`` (unit world joint axis
     ``a_fj``, joint position ``p_fj``); inches per radian."""
     lever = fingertips[:, None, :] - joint_positions
-    return jnp.swapaxes(jnp.cross(_safe_normalize(joint_axes), lever), -1, -2)
+    return jnp.swapaxes(jnp.cross(_normalize(joint_axes), lever), -1, -2)
 
 
 def squeeze_response(points: Array, normals: Array, depths: Array, jacobians: Array,
@@ -746,7 +727,7 @@ def squeeze_from_context(ctx):
     :func:`grasp_contacts` (touching fingertips), commanded depth ``SQUEEZE_DEPTH_IN`` plus
     each fingertip's planned penetration, the chain Jacobians from ``ctx.kin``."""
     points, normals, active, _ = grasp_contacts(ctx)
-    kin, hand, box = ctx.kin, ctx.hand, ctx.box
+    kin, hand = ctx.kin, ctx.hand
     axes = jnp.einsum("fjab,fjb->fja", kin.link_rotations,
                       jnp.asarray(hand.joint_axes, jnp.float32))
     jac = fingertip_jacobians(kin.fingertips, kin.joint_positions, axes)
@@ -754,7 +735,7 @@ def squeeze_from_context(ctx):
     inside = jnp.sum((kin.fingertips - points) * normals, axis=-1) > 0.0  # centre past surface
     pen = jnp.where(inside, hand.fingertip_radius + dist, hand.fingertip_radius - dist)
     depths = SQUEEZE_DEPTH_IN + jnp.maximum(pen, 0.0)
-    return squeeze_response(points, normals, depths, jac, box.position, active)
+    return squeeze_response(points, normals, depths, jac, ctx.obj.center, active)
 
 
 def squeeze_rotation_from_context(ctx) -> Array:
@@ -779,102 +760,12 @@ def face_margins(box_center: Array, box_rotation: Array, half_extents: Array,
     centre.  ``box_center [3]``, ``box_rotation [3, 3]`` (hand-from-object),
     ``half_extents [3]``, ``fingertips [F, 3]`` (hand frame, in).
     """
-    c = jnp.asarray(box_center, jnp.float32)
-    R = jnp.asarray(box_rotation, jnp.float32)
-    h = jnp.asarray(half_extents, jnp.float32)
-    p = (jnp.asarray(fingertips, jnp.float32) - c) @ R                   # [F, 3] local
-    out = jnp.abs(p) - h                                                # [F, 3]
-    inner = h - jnp.minimum(jnp.abs(p), h)                              # [F, 3] >= 0
-    m = []
-    for a in range(3):
-        b, c2 = (a + 1) % 3, (a + 2) % 3
-        m.append(jnp.minimum(inner[:, b], inner[:, c2]))
-    m = jnp.stack(m, axis=-1)                                           # [F, 3]
-    # face axis: the largest ``out`` (first one on ties), a running select (no argmax)
-    best, margin = out[:, 0], m[:, 0]
-    for a in (1, 2):
-        better = out[:, a] > best
-        best = jnp.where(better, out[:, a], best)
-        margin = jnp.where(better, m[:, a], margin)
-    return margin
+    return box_face_margins(box_center, box_rotation, half_extents, fingertips)
 
 
 def face_margin_from_context(ctx) -> Array:
     """Sum over touching fingertips (:func:`grasp_contacts`) of ``min(margin, cap)``, in
     (the ``face_margin`` fitness term; maximise; at most ``F * FACE_MARGIN_CAP``)."""
     _, _, active, _ = grasp_contacts(ctx)
-    box = ctx.box
-    m = face_margins(box.position, box.rotation, box.half_extents, ctx.kin.fingertips)
+    m = ctx.obj.contact_margin(ctx.kin.fingertips)
     return jnp.sum(jnp.where(active, jnp.minimum(m, FACE_MARGIN_CAP), 0.0))
-
-
-# ----------------------------------------------------------------------------- joint limits
-# The hold test (physics.squeeze_targets) moves each finger by the damped least-squares
-# joint step dq = J^T (J J^T + lambda^2 I)^-1 (d n) (fingertip travel d along the direction
-# n towards the object) and CLIPS the target q + dq to the joint limits, twice: the pregrasp
-# (d = -pregrasp_distance, fingertips backed off before closing) and the squeeze
-# (d = SQUEEZE_DEPTH_IN).  A finger whose step runs into a limit squeezes less, or along
-# another direction, than squeeze_response (which knows no limits) assumes.
-
-
-def joint_angles_from_kinematics(base_rotations: Array, link_rotations: Array,
-                                 joint_axes: Array) -> Array:
-    """Joint angles back from the link rotations: ``[F, 3, 3], [F, J, 3, 3], [F, J, 3] ->
-    [F, J]`` rad in ``(-pi, pi]``.
-
-    Link ``j`` is ``R_j = R_{j-1} Rot(a_j, q_j)`` (``R_{-1}`` the finger base rotation,
-    ``a_j`` the unit joint axis in the frame of link ``j - 1``, as in
-    :func:`jaxgrasp.kinematics.forward_kinematics`); with ``Rel = R_{j-1}^T R_j``,
-    ``sin q = a . vee(Rel - Rel^T) / 2`` and ``cos q = (tr Rel - 1) / 2``."""
-    base = jnp.asarray(base_rotations, jnp.float32)[:, None]
-    link = jnp.asarray(link_rotations, jnp.float32)
-    prev = jnp.concatenate([base, link[:, :-1]], axis=1)                # [F, J, 3, 3]
-    rel = jnp.swapaxes(prev, -1, -2) @ link
-    vee = jnp.stack([rel[..., 2, 1] - rel[..., 1, 2], rel[..., 0, 2] - rel[..., 2, 0],
-                     rel[..., 1, 0] - rel[..., 0, 1]], axis=-1) / 2.0
-    a = _safe_normalize(jnp.asarray(joint_axes, jnp.float32))
-    s = jnp.sum(vee * a, axis=-1)
-    c = (jnp.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return jnp.arctan2(s, c)
-
-
-def squeeze_joint_steps(jacobians: Array, directions: Array, depth=SQUEEZE_DEPTH_IN,
-                        damping: float = SQUEEZE_DAMPING_IN) -> Array:
-    """The hold test's squeeze step of every finger: ``[F, 3, J], [F, 3] -> [F, J]`` rad,
-    ``dq_f = J_f^T (J_f J_f^T + damping^2 I)^-1 (depth * n_f)`` (``depth``, ``damping`` in
-    in; ``n_f`` unit directions towards the object) — ``physics.squeeze_targets`` before
-    its clip to the joint limits."""
-    jac = jnp.asarray(jacobians, jnp.float32)
-    n = jnp.asarray(directions, jnp.float32)
-    jjt = jac @ jnp.swapaxes(jac, -1, -2) + (damping ** 2) * jnp.eye(3, dtype=jnp.float32)
-    x = jnp.einsum("fij,fj->fi", _inv3_spd(jjt), depth * n)
-    return jnp.einsum("fij,fi->fj", jac, x)
-
-
-def squeeze_limit_loss(q: Array, steps: Array, lower: Array, upper: Array) -> Array:
-    """Share of each finger's squeeze step the joint limits take away: ``[F, J]`` x 4 ->
-    ``[F]`` in ``[0, 1]`` (dimensionless), ``|dq - (clip(q + dq, lower, upper) - q)| /
-    |dq|`` (0 for a zero step).  ``q`` is clipped to the limits first."""
-    lo, hi = jnp.asarray(lower, jnp.float32), jnp.asarray(upper, jnp.float32)
-    q = jnp.clip(jnp.asarray(q, jnp.float32), lo, hi)
-    dq = jnp.asarray(steps, jnp.float32)
-    lost = dq - (jnp.clip(q + dq, lo, hi) - q)
-    n_dq = jnp.sqrt(jnp.sum(dq * dq, axis=-1))
-    n_lost = jnp.sqrt(jnp.sum(lost * lost, axis=-1))
-    return jnp.clip(n_lost / jnp.maximum(n_dq, _TINY), 0.0, 1.0)
-
-
-def squeeze_limit_from_context(ctx) -> Array:
-    """Sum over touching fingertips (:func:`grasp_contacts`) of :func:`squeeze_limit_loss`
-    of the squeeze step (the ``squeeze_limit`` fitness term; ``[]``, 0 to ``F``; minimise;
-    the pregrasp step is clipped for most grasps that hold, so it is left out).  Directions:
-    the contact normals (into the object); joint angles: :func:`joint_angles_from_kinematics`."""
-    _, normals, active, _ = grasp_contacts(ctx)
-    kin, hand = ctx.kin, ctx.hand
-    axes_local = jnp.asarray(hand.joint_axes, jnp.float32)
-    axes = jnp.einsum("fjab,fjb->fja", kin.link_rotations, axes_local)
-    jac = fingertip_jacobians(kin.fingertips, kin.joint_positions, axes)
-    q = joint_angles_from_kinematics(hand.base_rotations, kin.link_rotations, axes_local)
-    dq = squeeze_joint_steps(jac, normals, SQUEEZE_DEPTH_IN)
-    loss = squeeze_limit_loss(q, dq, hand.lower, hand.upper)
-    return jnp.sum(jnp.where(active, loss, 0.0))

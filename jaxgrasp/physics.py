@@ -1,18 +1,21 @@
-"""MuJoCo / MJX physics for jaxgrasp: an MJCF model of the hand and the box, batched
-penetration with MJX, and a DexGraspBench-style hold test in CPU MuJoCo.
+"""MuJoCo physics for jaxgrasp: an MJCF model of the hand and the object, and a
+DexGraspBench-style hold test in CPU MuJoCo.
 
 Units: jaxgrasp works in inches; MuJoCo works in metres. Everything this module takes or
 returns through its public API is in **inches and radians** unless a name says otherwise
 (``*_m`` metres, ``*_mm`` millimetres, ``*_deg`` degrees). The conversion happens only when
-the MJCF text is written (``INCH`` metres per inch) and when MuJoCo quantities are read back.
+the MJCF text is written (``INCH`` metres per inch, :mod:`jaxgrasp.units`) and when MuJoCo
+quantities are read back.  The object comes in through its
+:meth:`~jaxgrasp.objects.Box.geometry` (a box today).
 
 The MJCF mirrors the ``Hand`` contract of docs/DESIGN.md exactly: the world frame is the hand
 frame; each finger is a chain of bodies, body ``j`` placed at ``joint_offsets[j]`` in body
 ``j-1`` (the finger base body for ``j = 0``) with no rotation of its own, carrying a hinge about
 ``joint_axes[j]``; so body ``j``'s orientation is ``R_{j-1} rot(axis_j, q_j)``, the chain of
-``kinematics.forward_kinematics``. Link ``j`` is a capsule of ``link_radius`` from joint ``j`` to
-joint ``j+1`` (to the fingertip centre for the last link); a zero-length link becomes a sphere
-of ``link_radius``; the fingertip is a sphere of ``fingertip_radius``. See docs/physics.md.
+``kinematics.forward_kinematics``. Link ``j`` is a capsule of its ``link_radius`` from joint
+``j`` to joint ``j+1`` (to the fingertip centre for the last link); a zero-length link becomes
+a sphere of that radius; the fingertip is a sphere of its ``fingertip_radius``. See
+docs/physics.md.
 """
 
 from __future__ import annotations
@@ -21,13 +24,15 @@ import dataclasses
 import math
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
 
-INCH = 0.0254  # metres per inch
+from jaxgrasp.units import METRES_PER_INCH
+
+INCH = METRES_PER_INCH  # metres per inch
 OBJECT_BODY = "object"
 DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
 _DIR_VECTORS = {
@@ -138,18 +143,23 @@ def _np(x) -> np.ndarray:
 
 
 def _hand_arrays(hand) -> dict[str, np.ndarray]:
-    """The Hand NamedTuple's fields as float64 numpy arrays (works for any duck type)."""
+    """The Hand's array fields as float64 numpy arrays, radii at full shape
+    (``link_radius [F, J]``, ``fingertip_radius [F]``)."""
     names = ("base_positions", "base_rotations", "joint_axes", "joint_offsets", "tip_offset",
              "lower", "upper", "link_radius", "fingertip_radius")
-    return {n: _np(getattr(hand, n)) for n in names}
+    h = {n: _np(getattr(hand, n)) for n in names}
+    h["link_radius"] = np.broadcast_to(h["link_radius"], h["lower"].shape)
+    h["fingertip_radius"] = np.broadcast_to(h["fingertip_radius"], h["lower"].shape[:1])
+    return h
 
 
-def _box_arrays(box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(size [3] in, position [3] in, rotation [3, 3]) of a Box (or any duck type)."""
-    size = _np(box.size).reshape(3)
-    pos = _np(box.position).reshape(3)
-    rot = _np(getattr(box, "rotation", np.eye(3))).reshape(3, 3)
-    return size, pos, rot
+def _box_arrays(obj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(size [3] in, position [3] in, rotation [3, 3]) of an object whose
+    :meth:`~jaxgrasp.objects.Box.geometry` is a box."""
+    geom = obj.geometry()
+    if geom.kind != "box":
+        raise ValueError(f"the hold test simulates boxes, got a {geom.kind}")
+    return _np(geom.dims["size"]).reshape(3), _np(geom.position), _np(geom.rotation)
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
@@ -184,8 +194,6 @@ def hand_mjcf(hand, box=None, *, q=None, free_object: bool = True,
     cfg = config or ValidationConfig()
     h = _hand_arrays(hand)
     F, J = h["lower"].shape
-    r_link = float(h["link_radius"]) * INCH
-    r_tip = float(h["fingertip_radius"]) * INCH
     q0 = None if q is None else _np(q).reshape(F, J)
     sl, st = cfg.friction
     L = []
@@ -203,11 +211,13 @@ def hand_mjcf(hand, box=None, *, q=None, free_object: bool = True,
     a('  <worldbody>')
     a('    <body name="hand">')
     for i in range(F):
+        r_tip = float(h["fingertip_radius"][i]) * INCH
         a(f'      <body name="f{i}_base" pos="{_f(h["base_positions"][i] * INCH)}" '
           f'quat="{_f(_quat(h["base_rotations"][i]))}">')
         indent = "        "
         for j in range(J):
             end = h["joint_offsets"][i, j + 1] if j + 1 < J else h["tip_offset"][i]
+            r_link = float(h["link_radius"][i, j]) * INCH
             a(f'{indent}<body name="f{i}_link{j}" pos="{_f(h["joint_offsets"][i, j] * INCH)}">')
             axis = h["joint_axes"][i, j] / np.linalg.norm(h["joint_axes"][i, j])
             a(f'{indent}  <joint name="f{i}_j{j}" axis="{_f(axis)}" '
@@ -578,151 +588,3 @@ def validate_many(grasps: Sequence[tuple[Any, Any, Any]], processes: int | None 
     ctx = multiprocessing.get_context("spawn")
     with ctx.Pool(n) as pool:
         return pool.map(_run_job, jobs, chunksize=max(1, len(jobs) // (4 * n)))
-
-
-# ----------------------------------------------------------------------------- MJX
-
-
-class MJXPenetration(NamedTuple):
-    hand_object: Any   # [N] in, deepest hand-object penetration (0 if none)
-    hand_hand: Any     # [N] in, deepest penetration between different fingers
-
-
-def _mjx_setup(hand, box):
-    from mujoco import mjx
-
-    model = model_from(hand, box, free_object=False)
-    idx = _index(model)
-    mx = mjx.put_model(model, impl="jax")
-    dx = mjx.make_data(mx, impl="jax")
-    return model, idx, mx, dx
-
-
-def _mjx_reduce(contact, idx: _Index):
-    """Deepest hand-object and hand-hand (different fingers) penetration, inches. Each MJX
-    contact row has a static geom pair, so the masks are constants under jit."""
-    import jax.numpy as jnp
-
-    finger = jnp.asarray(idx.geom_finger)
-    f1, f2 = finger[contact.geom[:, 0]], finger[contact.geom[:, 1]]
-    is_obj = jnp.any(contact.geom == idx.obj_geom, axis=1) & (idx.obj_geom >= 0)
-    ho_mask = is_obj & (jnp.maximum(f1, f2) >= 0)
-    hh_mask = (f1 >= 0) & (f2 >= 0) & (f1 != f2)
-    # MJX writes a placeholder distance (1.0) for separated pairs: use dist < 0 only
-    pen = jnp.maximum(-contact.dist, 0.0) / INCH
-    ho = jnp.max(jnp.where(ho_mask, pen, 0.0), initial=0.0)
-    hh = jnp.max(jnp.where(hh_mask, pen, 0.0), initial=0.0)
-    return ho, hh
-
-
-def mjx_penetration(hand, box) -> Callable:
-    """Batched MJX penetration: returns ``f(q_batch [N, F, J]) -> MJXPenetration`` (inches),
-    jit-compiled, vmapped over the batch. ``box`` is baked into the model (fixed body).
-
-    Only depths (dist < 0) are meaningful: MJX reports 1.0 for separated pairs, so distances
-    of non-touching fingers must come from jaxgrasp's own geometry (objects.signed_distance).
-    """
-    import jax
-    import jax.numpy as jnp
-    from mujoco import mjx
-
-    model, idx, mx, dx = _mjx_setup(hand, box)
-    qadr = jnp.asarray(idx.qadr.ravel())
-
-    def one(q):
-        d = dx.replace(qpos=dx.qpos.at[qadr].set(jnp.ravel(q).astype(dx.qpos.dtype)))
-        d = mjx.collision(mx, mjx.kinematics(mx, d))
-        return _mjx_reduce(d._impl.contact, idx)
-
-    batched = jax.jit(jax.vmap(one))
-
-    def f(q_batch):
-        ho, hh = batched(jnp.asarray(q_batch))
-        return MJXPenetration(ho, hh)
-
-    return f
-
-
-def _frame_from_z(z):
-    """A rotation matrix (columns x, y, z) whose z column is the unit vector ``z``."""
-    import jax.numpy as jnp
-
-    a = jnp.where(jnp.abs(z[0]) < 0.9, jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0]))
-    x = jnp.cross(a, z)
-    x = x / jnp.linalg.norm(x)
-    y = jnp.cross(z, x)
-    return jnp.stack([x, y, z], axis=1)
-
-
-def mjx_penetration_from_geometry(hand) -> Callable:
-    """``f(kin, box) -> (hand_object, hand_hand)`` penetration (inches, scalars) for ONE
-    grasp, placing MJX geoms from jaxgrasp's own ``Kinematics`` and a traced ``Box`` (so the
-    object may vary between calls). Pure JAX: vmap/jit it freely; used by
-    :func:`penetration_term`."""
-    import jax.numpy as jnp
-    from mujoco import mjx
-
-    class _UnitBox(NamedTuple):
-        size: Any
-        position: Any
-        rotation: Any
-
-    model, idx, mx, dx = _mjx_setup(
-        hand, _UnitBox(np.ones(3), np.zeros(3), np.eye(3)))
-    is_capsule = model.geom_type[idx.link_geom] == mujoco.mjtGeom.mjGEOM_CAPSULE
-    link_g = jnp.asarray(idx.link_geom)
-    tip_g = jnp.asarray(idx.tip_geom)
-    geom_size = mx.geom_size
-
-    def f(kin, box):
-        s = jnp.asarray(kin.segment_starts) * INCH
-        e = jnp.asarray(kin.segment_ends) * INCH
-        ctr = 0.5 * (s + e)
-        ax = e - s
-        n = jnp.linalg.norm(ax, axis=-1, keepdims=True)
-        z = jnp.where(n > 1e-12, ax / jnp.maximum(n, 1e-12), jnp.array([0.0, 0.0, 1.0]))
-        import jax
-
-        mats = jax.vmap(jax.vmap(_frame_from_z))(z)
-        xpos = dx.geom_xpos.at[link_g].set(ctr).at[tip_g].set(
-            jnp.asarray(kin.fingertips) * INCH)
-        xmat = dx.geom_xmat.at[link_g].set(mats).at[tip_g].set(jnp.eye(3))
-        xpos = xpos.at[idx.obj_geom].set(jnp.asarray(box.position) * INCH)
-        xmat = xmat.at[idx.obj_geom].set(jnp.asarray(box.rotation))
-        size = geom_size.at[idx.obj_geom].set(jnp.asarray(box.size) / 2 * INCH)
-        # capsule half-lengths follow the kinematics too (they are fixed for a rigid hand)
-        half = jnp.where(jnp.asarray(is_capsule), n[..., 0] / 2, 0.0)
-        size = size.at[link_g, 1].set(jnp.where(jnp.asarray(is_capsule), half,
-                                                size[link_g, 1]))
-        m = mx.tree_replace({"geom_size": size})
-        d = dx.replace(geom_xpos=xpos.astype(dx.geom_xpos.dtype),
-                       geom_xmat=xmat.astype(dx.geom_xmat.dtype))
-        d = mjx.collision(m, d)
-        return _mjx_reduce(d._impl.contact, idx)
-
-    return f
-
-
-def penetration_term(hand) -> Callable:
-    """A fitness term ``ctx -> hand-object + hand-hand penetration`` (inches, >= 0) computed
-    with MJX, for ``fitness.evaluate(..., extra_terms={"mjx_penetration": term})``; give it a
-    negative weight. For an infeasibility test use :func:`penetration_feasible`."""
-    f = mjx_penetration_from_geometry(hand)
-
-    def term(ctx):
-        ho, hh = f(ctx.kin, ctx.box)
-        return ho + hh
-
-    return term
-
-
-def penetration_feasible(hand, max_penetration: float, max_hand_hand: float = 0.0) -> Callable:
-    """``ctx -> bool``: feasible iff MJX hand-object penetration <= ``max_penetration`` and
-    finger-finger penetration <= ``max_hand_hand`` (inches)."""
-    f = mjx_penetration_from_geometry(hand)
-
-    def ok(ctx):
-        ho, hh = f(ctx.kin, ctx.box)
-        return (ho <= max_penetration) & (hh <= max_hand_hand)
-
-    return ok

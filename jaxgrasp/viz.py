@@ -1,18 +1,21 @@
 """Headless pictures of grasps and of search convergence (matplotlib, Agg backend).
 
-* :func:`plot_grasp` draws a hand in a joint configuration ``q`` together with the box it
-  grasps, from the paper's three views (section 7, figure 13): *Asymmetric* (an oblique 3-D
-  view), *Side* (looking along the hand's ``y`` axis, so finger flexion is seen) and *Top*
-  (looking down ``-z`` onto the palm).  Every view shows the palm (``z = 0``), the box as a
-  translucent shaded solid, every finger's links as capsules (``link_radius``) in its own
-  colour with its joints as dots, the fingertip spheres (``fingertip_radius``), the virtual
-  spheres of the fitness (``sphere_radius``, wireframe) and the polygon through the
-  fingertip centres (the fingertip triangle for a 3-finger hand).  All views use one
-  centre and one span on every axis (equal aspect ratio), so distances can be compared.
+* :func:`plot_grasp` draws a hand in a joint configuration ``q`` together with the object
+  it grasps, from the paper's three views (section 7, figure 13): *Asymmetric* (an oblique
+  3-D view), *Side* (looking along the hand's ``y`` axis, so finger flexion is seen) and
+  *Top* (looking down ``-z`` onto the palm).  Every view shows the palm (around the finger
+  bases), the object as a translucent shaded solid (its
+  :meth:`~jaxgrasp.objects.Box.geometry`), every finger's links as capsules
+  (``link_radius``) in its own colour with its joints as dots, the fingertip spheres
+  (``fingertip_radius``), the virtual spheres of the fitness (``sphere_radius``, wireframe)
+  and the polygon through the fingertip centres (the fingertip triangle for a 3-finger
+  hand).  All views use one centre and one span on every axis (equal aspect ratio), so
+  distances can be compared.
 * :func:`plot_convergence` draws the best and mean fitness per generation and the share of
   feasible genomes (twin axis).
 
-Units are the library's: inches, hand frame (palm plane ``z = 0``, palm normal ``+z``).
+Units are the library's: inches, hand frame (the views assume fingers reaching towards
+``+z``, as the Salisbury hand's do).
 Both functions build a :class:`matplotlib.figure.Figure` with its own
 :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg` and never touch ``pyplot``'s
 global state, so they work without a display and from several threads.  Nothing is
@@ -89,19 +92,16 @@ def _cylinder_mesh(a, b, radius, n_u: int = 16):
     return pts[..., 0], pts[..., 1], pts[..., 2]
 
 
-def _box_corners_and_faces(size, position, rotation):
-    half = 0.5 * np.asarray(size, float)
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
-                     dtype=float)
-    corners = (signs * half) @ np.asarray(rotation, float).T + np.asarray(position, float)
-    # corner index = 4 * (sx > 0) + 2 * (sy > 0) + (sz > 0); faces listed counter-clockwise
-    # seen from outside, with their outward normal in the object frame
-    faces = [([0, 1, 3, 2], [-1, 0, 0]), ([4, 6, 7, 5], [1, 0, 0]),
-             ([0, 4, 5, 1], [0, -1, 0]), ([2, 3, 7, 6], [0, 1, 0]),
-             ([0, 2, 6, 4], [0, 0, -1]), ([1, 5, 7, 3], [0, 0, 1])]
-    polys = [corners[idx] for idx, _ in faces]
-    normals = np.array([n for _, n in faces], float) @ np.asarray(rotation, float).T
-    return corners, polys, normals
+def _object_polygons(geometry):
+    """``(vertices, polygons, outward normals)`` of an object's
+    :class:`~jaxgrasp.objects.ObjectGeometry` (faces counter-clockwise seen from outside)."""
+    verts = np.asarray(geometry.vertices, float)
+    polys = [verts[list(idx)] for idx in geometry.faces]
+    normals = []
+    for poly in polys:
+        n = np.cross(poly[1] - poly[0], poly[2] - poly[0])
+        normals.append(n / max(np.linalg.norm(n), 1e-12))
+    return verts, polys, np.array(normals)
 
 
 def _convex_hull_2d(points):
@@ -132,6 +132,13 @@ def _palm_polygon(base_positions, margin):
     xy = (np.asarray(base_positions, float)[:, None, :2] + disc[None]).reshape(-1, 2)
     hull = _convex_hull_2d(xy)
     return np.concatenate([hull, np.zeros((len(hull), 1))], axis=1)
+
+
+def _radius_text(r):
+    """``"r=0.375 in"``, or the radii joined by ``/`` when they differ."""
+    r = np.asarray(r, float)
+    return (f"r={r[0]:.3g} in" if np.allclose(r, r[0])
+            else "r=" + "/".join(f"{v:.3g}" for v in r) + " in")
 
 
 def _shade(color, normal, light=(-0.35, -0.55, 0.75), lo: float = 0.55):
@@ -185,8 +192,8 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
     Args:
         hand: a :class:`~jaxgrasp.hands.Hand` with ``F`` fingers of ``J`` joints.
         q: ``[F, J]`` joint angles, rad (array-like; a flat ``[F * J]`` genome is reshaped).
-        box: a :class:`~jaxgrasp.objects.Box` (full side lengths ``size``, centre
-            ``position``, hand-from-object ``rotation``), or ``None`` to draw the hand alone.
+        box: the object (anything with a :meth:`~jaxgrasp.objects.Box.geometry`, e.g. a
+            :class:`~jaxgrasp.objects.Box`), or ``None`` to draw the hand alone.
         sphere_radius: virtual-sphere radius, in; a scalar or one per finger ``[F]``
             (``FitnessParams.sphere_radius``).
         title: figure title (optional).
@@ -217,8 +224,8 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
     seg_a = np.asarray(kin.segment_starts, float)
     seg_b = np.asarray(kin.segment_ends, float)
     bases = np.asarray(hand.base_positions, float)
-    link_r = float(np.asarray(hand.link_radius))
-    tip_r = float(np.asarray(hand.fingertip_radius))
+    link_r = np.broadcast_to(np.asarray(hand.link_radius, float), (num_f, num_j))
+    tip_r = np.broadcast_to(np.asarray(hand.fingertip_radius, float), (num_f,))
     sph_r = np.broadcast_to(np.asarray(sphere_radius, float), (num_f,)).astype(float)
 
     comps, feas_in, fitness = _split_report(components)
@@ -226,15 +233,15 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
         feasible = feas_in
 
     # --- everything drawn, for the common limits
-    palm_margin = max(1.5 * link_r, 0.6 * tip_r, 0.25)
+    palm_margin = max(1.5 * float(link_r.max()), 0.6 * float(tip_r.max()), 0.25)
     palm = _palm_polygon(bases, palm_margin)
     extent_pts = [palm, bases, joints.reshape(-1, 3)]
     extent_pts += [tips + r for r in (sph_r[:, None], -sph_r[:, None])]
-    extent_pts += [tips + tip_r, tips - tip_r]
+    extent_pts += [tips + tip_r[:, None], tips - tip_r[:, None]]
     box_geom = None
     if box is not None:
-        box_geom = _box_corners_and_faces(np.asarray(box.size), np.asarray(box.position),
-                                          np.asarray(box.rotation))
+        geometry = box.geometry()
+        box_geom = _object_polygons(geometry)
         extent_pts.append(box_geom[0])
     allp = np.concatenate([np.asarray(p, float).reshape(-1, 3) for p in extent_pts])
     allp = allp[np.all(np.isfinite(allp), axis=1)]
@@ -278,20 +285,18 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
                       markerfacecolor="white", markeredgecolor="k", label=n)
                for c, n in zip(colors, names, strict=True)]
     handles.append(Line2D([], [], ls="none", marker="o", markersize=10, markerfacecolor="0.5",
-                          markeredgecolor="0.5", label=f"fingertip (r={tip_r:.3g} in)"))
-    r_txt = (f"r={sph_r[0]:.3g} in" if np.allclose(sph_r, sph_r[0])
-             else "r=" + "/".join(f"{r:.3g}" for r in sph_r) + " in")
+                          markeredgecolor="0.5", label="fingertip (" + _radius_text(tip_r) + ")"))
+    r_txt = _radius_text(sph_r)
     handles.append(Line2D([], [], ls="none", marker="o", markersize=13, markerfacecolor="none",
                           markeredgecolor="0.4", label=f"virtual sphere ({r_txt})"))
     if num_f >= 2:
         handles.append(Line2D([], [], color=_TRIANGLE_COLOR, lw=1.5, ls="--",
                               label="fingertip triangle" if num_f == 3 else "fingertip polygon"))
     if box_geom is not None:
-        size = np.asarray(box.size, float)
         handles.append(Patch(facecolor=_BOX_COLOR, alpha=0.5, edgecolor="k",
-                             label="box " + " x ".join(f"{s:.3g}" for s in size) + " in"))
+                             label=geometry.label))
     handles.append(Patch(facecolor=_PALM_COLOR, alpha=0.6, edgecolor="0.4",
-                         label="palm (z = 0)"))
+                         label="palm"))
     ncol = len(handles) if len(handles) <= 9 else -(-len(handles) // 2)
     bottom = 0.14 if ncol == len(handles) else 0.19
     fig.subplots_adjust(left=0.01, right=0.99, bottom=bottom, top=top, wspace=0.02)
@@ -326,14 +331,14 @@ def _draw_scene(ax, palm, box_geom, joints, tips, seg_a, seg_b, link_r, tip_r, s
             a, b = seg_a[f, j], seg_b[f, j]
             if np.linalg.norm(b - a) < 1e-9 or not np.all(np.isfinite([a, b])):
                 continue
-            ax.plot_surface(*_cylinder_mesh(a, b, link_r), color=c, alpha=0.45, linewidth=0,
+            ax.plot_surface(*_cylinder_mesh(a, b, link_r[f, j]), color=c, alpha=0.45, linewidth=0,
                             shade=True, antialiased=False)
         chain = np.concatenate([joints[f], tips[f][None]], axis=0)
         ax.plot(chain[:, 0], chain[:, 1], chain[:, 2], color=c, lw=3.0, solid_capstyle="round",
                 zorder=5)
         ax.scatter(joints[f, :, 0], joints[f, :, 1], joints[f, :, 2], s=22, c="white",
                    edgecolors="k", linewidths=0.8, depthshade=False, zorder=6)
-        ax.plot_surface(*_sphere_mesh(tips[f], tip_r), color=c, alpha=0.8, linewidth=0,
+        ax.plot_surface(*_sphere_mesh(tips[f], tip_r[f]), color=c, alpha=0.8, linewidth=0,
                         shade=True, antialiased=False)
         ax.plot_wireframe(*_sphere_mesh(tips[f], sph_r[f], 16, 9), color=c, alpha=0.55,
                           linewidth=0.6)

@@ -15,6 +15,7 @@ from _reference import (
 )
 
 from jaxgrasp import fitness as fit
+from jaxgrasp import rules
 from jaxgrasp.fitness import (
     FitnessParams,
     GraspContext,
@@ -24,11 +25,11 @@ from jaxgrasp.fitness import (
     segment_distance2,
     segment_hits_box,
     sphere_area,
-    tip_geometry,
 )
 from jaxgrasp.hands import salisbury_hand
 from jaxgrasp.kinematics import forward_kinematics
 from jaxgrasp.objects import Box, signed_distance, surface_area
+from jaxgrasp.terms import sphere_query
 
 HAND = salisbury_hand()
 PI = math.pi
@@ -44,8 +45,8 @@ def _ctx(tips, dirs, box, params=None, with_geom=True):
     params = FitnessParams() if params is None else params
     kin = forward_kinematics(HAND, jnp.zeros((3, 3)))
     kin = kin._replace(fingertips=tips, distal_directions=dirs)
-    geom = tip_geometry(HAND, kin, box, params) if with_geom else None
-    return GraspContext(HAND, kin, box, params, geom)
+    ctx = GraspContext(HAND, kin, box, params)
+    return ctx._replace(geom=sphere_query(ctx)) if with_geom else ctx
 
 
 @jax.jit
@@ -120,7 +121,7 @@ DEFAULT_PARAMS = FitnessParams(min_tip_separation=0.75)  # same pytree structure
 def _traced(params):
     """``params`` with float32 array leaves: one pytree structure, compiled once for all."""
     return params._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in
-                              params._asdict().items() if k != "finger_roles"})
+                              params._asdict().items() if v is not None and k != "finger_roles"})
 
 
 def EVAL(q, box, params=DEFAULT_PARAMS):
@@ -359,11 +360,11 @@ def test_contact_planes_cap_and_against_reference_areas():
     boxes = Box(sizes, pos, rots)
     fa = np.asarray(jax.jit(jax.vmap(face_areas))(boxes, jnp.asarray(cents, jnp.float32),
                                                   jnp.asarray(radius, jnp.float32)))
-    geom = jax.jit(jax.vmap(lambda b, c, r: tip_geometry(
+    geom = jax.jit(jax.vmap(lambda b, c, r: sphere_query(GraspContext(
         HAND, forward_kinematics(HAND, jnp.zeros((3, 3)))._replace(
-            fingertips=jnp.broadcast_to(c, (3, 3))), b, FitnessParams(sphere_radius=r))))(
+            fingertips=jnp.broadcast_to(c, (3, 3))), b, FitnessParams(sphere_radius=r)))))(
         boxes, jnp.asarray(cents, jnp.float32), jnp.asarray(radius, jnp.float32))
-    d = np.sqrt(np.asarray(geom.rect_dist2)[:, 0])
+    d = np.sqrt(np.concatenate([np.asarray(r) for r in geom.rect2], axis=-1)[:, 0])
     clear = np.all(np.abs(d - radius[:, None]) > 1e-3, axis=1)
     touched = d < radius[:, None]
     assert np.array_equal(touched[clear], (fa > 0)[clear])
@@ -530,9 +531,9 @@ def test_feasibility_rule_selection():
 
 
 def test_collision_pairs_static():
-    seg, tip_seg, tip_tip = fit._collision_pairs(3, 3, fit._static_link_lengths(HAND))
+    seg, tip_seg, tip_tip = rules.collision_pairs(3, 3, rules.static_link_lengths(HAND))
     assert len(seg) == 12 and len(tip_seg) == 12 and len(tip_tip) == 3
-    seg, tip_seg, tip_tip = fit._collision_pairs(3, 3, None)  # traced hand: all links
+    seg, tip_seg, tip_tip = rules.collision_pairs(3, 3, None)  # traced hand: all links
     assert len(seg) == 27 + 3 and len(tip_seg) == 18
 
 
@@ -663,34 +664,12 @@ def test_link_penetration_exact_matches_signed_search(depth):
     pb = GraspProblem(params=params)
     q = jax.random.uniform(jax.random.key(3), (4000, 3, 3), minval=pb.lower, maxval=pb.upper)
 
-    exact = jax.vmap(lambda q: fit.rule_link_penetration(
+    exact = jax.vmap(lambda q: rules.rule_link_penetration(
         fit.make_context(HAND, q, box, params)))(q)
     # the signed reference: traced parameters force the golden-section path
-    signed = jax.vmap(lambda q, d: fit.rule_link_penetration(
+    signed = jax.vmap(lambda q, d: rules.rule_link_penetration(
         fit.make_context(HAND, q, box, params._replace(max_link_depth=d))),
         in_axes=(0, None))(q, jnp.float32(depth))
     exact, signed = np.asarray(exact), np.asarray(signed)
     assert 0 < exact.sum() < len(exact)
     assert np.mean(exact != signed) < 2e-3
-
-
-def test_terms_share_one_q1_per_context(monkeypatch):
-    """epsilon, epsilon_fc and force_closure_bonus read one Q1 per context (a report of every
-    term traces and compiles it once), and equal the terms computed from it."""
-    from jaxgrasp import metrics
-
-    calls = []
-    real = metrics.epsilon_from_context
-    monkeypatch.setattr(metrics, "epsilon_from_context", lambda ctx: calls.append(1) or real(ctx))
-    box = Box((2.0, 2.0, 2.0))
-    tips = jnp.array([[1.2, 0.0, 0.0], [-1.2, 0.5, 0.0], [0.0, -1.2, 0.3]])
-    ctx = _ctx(tips, -tips / jnp.linalg.norm(tips, axis=1, keepdims=True), box)
-    values = {name: fit.TERMS[name](ctx) for name in ("epsilon", "epsilon_fc",
-                                                      "force_closure_bonus")}
-    assert len(calls) == 1
-    q1 = float(real(ctx))
-    assert float(values["epsilon"]) == q1
-    assert float(values["epsilon_fc"]) == pytest.approx(q1 + fit.EPSILON_FC_PENALTY * min(q1, 0))
-    assert float(values["force_closure_bonus"]) == float(q1 >= fit.FORCE_CLOSURE_MARGIN)
-    fit.TERMS["epsilon"](_ctx(tips, tips, box))  # another context: its own Q1
-    assert len(calls) == 2

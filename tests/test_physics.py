@@ -1,4 +1,4 @@
-"""MuJoCo/MJX physics: MJCF-kinematics agreement, MJX penetration, the hold test, the CLI."""
+"""MuJoCo physics: MJCF-kinematics agreement, the hold test, the CLI."""
 
 from __future__ import annotations
 
@@ -125,39 +125,6 @@ def test_single_finger_fails(hand, box):
 def test_penetration_is_reported(hand, box):
     r = P.validate_grasp(hand, box, pinch(pen=0.05))
     assert r.max_penetration == pytest.approx(0.05, abs=2e-3)
-
-
-def test_mjx_penetration_matches_cpu_mujoco(hand, box):
-    import jax
-
-    from jaxgrasp.kinematics import forward_kinematics
-
-    rng = np.random.default_rng(3)
-    lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
-    pens = np.linspace(-0.05, 0.3, 6)   # fingertip spheres: apart ... 0.3 in deep
-    qs = np.concatenate([np.stack([pinch(pen=p) for p in pens]),
-                         lo + (hi - lo) * rng.random((10, 3, 3))]).astype(np.float32)
-    ho, hh = P.mjx_penetration(hand, box)(qs)
-    ho, hh = np.asarray(ho), np.asarray(hh)
-    np.testing.assert_allclose(ho[: len(pens)], np.maximum(pens, 0), atol=1e-4)
-    # CPU MuJoCo reference (the same model)
-    m = P.model_from(hand, box, free_object=False)
-    d = mujoco.MjData(m)
-    idx = P._index(m)
-    ref = []
-    for q in qs:
-        P._set_hand(m, d, idx, q.astype(float))
-        mujoco.mj_forward(m, d)
-        ref.append(P._contacts(m, d, idx)[:2])
-    ref = np.array(ref) / P.INCH
-    np.testing.assert_allclose(hh, ref[:, 1], atol=1e-4)          # capsule/sphere pairs
-    np.testing.assert_allclose(ho[: len(pens)], ref[: len(pens), 0], atol=1e-4)
-    assert np.array_equal(ho > 1e-3, ref[:, 0] > 1e-3)           # same pairs touch
-    # the geometry-driven variant (jaxgrasp kinematics, traced box) gives the same numbers
-    g = P.mjx_penetration_from_geometry(hand)
-    ho2, hh2 = jax.jit(jax.vmap(lambda q: g(forward_kinematics(hand, q), box)))(qs)
-    np.testing.assert_allclose(np.asarray(ho2), ho, atol=1e-4)
-    np.testing.assert_allclose(np.asarray(hh2), hh, atol=1e-4)
 
 
 def _result_json(path, q, **extra):

@@ -1,0 +1,367 @@
+"""Feasibility rules (paper 4.6: "configurations with an intersection are deleted").
+
+Each rule is ``rule(ctx: GraspContext) -> bool scalar``, True when the grasp SATISFIES it.
+The rules that need no declared roles apply to any hand: fingertip spacing, self-collision
+of the link capsules, fingertip and link penetration into the object (through the object
+interface) and the palm (the hand's declared palm solids).  The paper's layout rules
+(finger order, thumb opposition) read the hand's declared finger roles and are satisfied
+trivially (not applicable) for a hand that declares none.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp.geometry import (
+    comps,
+    dot_c,
+    point_segment_distance2_c,
+    safe_normalize,
+    segment_distance2_c,
+)
+from jaxgrasp.hands import Hand
+from jaxgrasp.terms import kin_parts, sphere_query
+from jaxgrasp.tracing import static_value
+
+if TYPE_CHECKING:
+    from jaxgrasp.fitness import GraspContext
+
+__all__ = [
+    "rule_fingertip_separation",
+    "rule_finger_order",
+    "rule_thumb_opposition",
+    "rule_link_collision",
+    "rule_fingertip_penetration",
+    "rule_link_penetration",
+    "rule_palm",
+    "layout_roles",
+    "collision_pairs",
+    "RULES",
+    "DEFAULT_RULES",
+    "feasibility",
+]
+
+
+def _tips(ctx: GraspContext):
+    return kin_parts(ctx).tips
+
+
+def _segments(ctx: GraspContext):
+    """``(starts, ends)``: per joint ``j`` the components ``(x, y, z)`` of ``[F]`` arrays."""
+    if ctx.parts is not None:
+        p = ctx.parts
+        return p.joints, p.joints[1:] + [p.tips]
+    kin = ctx.kin
+    j_count = kin.segment_starts.shape[-2]
+    return ([comps(kin.segment_starts[..., j, :]) for j in range(j_count)],
+            [comps(kin.segment_ends[..., j, :]) for j in range(j_count)])
+
+
+def _link_radius(hand: Hand, f=None, j=None):
+    """The link radius: the shared scalar, or link ``(f, j)``'s (``f`` may be a slice)."""
+    r = hand.link_radius
+    return r if jnp.ndim(r) == 0 else r[f, j]
+
+
+def _tip_radius(hand: Hand, f=None):
+    r = hand.fingertip_radius
+    return r if jnp.ndim(r) == 0 or f is None else r[f]
+
+
+def layout_roles(ctx: GraspContext) -> tuple[int, int, int] | None:
+    """``(finger 1, finger 2, thumb)`` of the layout rules: ``params.finger_roles`` when given,
+    else the hand's declared roles, else ``None`` (the layout rules do not apply)."""
+    if ctx.params.finger_roles is not None:
+        return tuple(ctx.params.finger_roles)
+    return ctx.hand.roles.triangle
+
+
+def rule_fingertip_separation(ctx: GraspContext) -> jax.Array:
+    """Paper rule 1: every pair of fingertip centres is at least ``min_tip_separation`` apart.
+
+    ``min_tip_separation`` defaults to the sum of the two fingertip radii (fingertip spheres
+    do not overlap); the paper says "twice the sphere radius".
+    """
+    sep = ctx.params.min_tip_separation
+    rt = ctx.hand.fingertip_radius
+    t = _tips(ctx)
+    n = t[0].shape[-1]
+    ok = jnp.asarray(True)
+    for a in range(n):
+        for b in range(a + 1, n):
+            if sep is not None:
+                need = sep
+            elif jnp.ndim(rt) == 0:
+                need = 2.0 * rt
+            else:
+                need = rt[a] + rt[b]
+            diff = tuple(v[..., a] - v[..., b] for v in t)
+            ok = ok & (dot_c(diff, diff) >= jnp.square(need))
+    return ok
+
+
+def rule_finger_order(ctx: GraspContext) -> jax.Array:
+    """Paper rule 2: finger 2 must not be "to the right of" finger 1 (crossed fingers).
+
+    With ``side = unit(base_f1 - base_f2)`` (``+y`` for the Salisbury hand) the rule fails
+    when ``(tip_f2 - tip_f1) · side > 0`` (Salisbury: ``tip2.y > tip1.y``).  Satisfied when
+    the hand declares no roles.
+    """
+    roles = layout_roles(ctx)
+    if roles is None:
+        return jnp.asarray(True)
+    f1, f2, _ = roles
+    b = ctx.hand.base_positions
+    side = safe_normalize(b[f1] - b[f2])
+    t = _tips(ctx)
+    return dot_c([v[..., f2] - v[..., f1] for v in t], comps(side)) <= 0.0
+
+
+def rule_thumb_opposition(ctx: GraspContext) -> jax.Array:
+    """Paper rule 3: neither finger 1 nor finger 2 may be "in front of" the thumb.
+
+    With ``fwd = unit(base_thumb - (base_f1 + base_f2)/2)`` (``+x`` for Salisbury) the rule
+    fails when ``(tip_f - tip_thumb) · fwd > 0`` for ``f`` in {finger 1, finger 2}
+    (Salisbury: a finger tip's ``x`` exceeds the thumb tip's ``x``).  Satisfied when the
+    hand declares no roles.
+    """
+    roles = layout_roles(ctx)
+    if roles is None:
+        return jnp.asarray(True)
+    f1, f2, th = roles
+    b = ctx.hand.base_positions
+    fwd = comps(safe_normalize(b[th] - 0.5 * (b[f1] + b[f2])))
+    t = _tips(ctx)
+    return ((dot_c([v[..., f1] - v[..., th] for v in t], fwd) <= 0.0)
+            & (dot_c([v[..., f2] - v[..., th] for v in t], fwd) <= 0.0))
+
+
+def static_link_lengths(hand: Hand):
+    """``[F, J]`` NumPy link lengths if the hand is concrete (they do not depend on ``q``),
+    else ``None``."""
+    off, tip = static_value(hand.joint_offsets), static_value(hand.tip_offset)
+    if off is None or tip is None:
+        return None
+    return np.linalg.norm(np.concatenate([off[:, 1:], tip[:, None]], axis=1), axis=-1)
+
+
+def collision_pairs(num_fingers: int, num_joints: int, lengths=None):
+    """Static index pairs (Python ints) checked by :func:`rule_link_collision`.
+
+    Link ``u = f J + j``.  Segment pairs: links of different fingers, and non-adjacent
+    links of one finger.  Zero-length links (known statically, e.g. the Salisbury yaw link,
+    a point at the proximal joint, or padding joints) are merged into the next link of their
+    finger, which starts at the same point, and skipped.  Tip pairs: fingertip ``f`` vs the
+    links of the other fingers, and fingertip pairs.
+    """
+    n = num_fingers * num_joints
+    keep = [True] * n
+    if lengths is not None:
+        for u in range(n):
+            f, j = divmod(u, num_joints)
+            keep[u] = not (lengths[f, j] == 0.0 and j < num_joints - 1)
+    seg = []
+    for u in range(n):
+        for v in range(u + 1, n):
+            fu, ju = divmod(u, num_joints)
+            fv, jv = divmod(v, num_joints)
+            if not (keep[u] and keep[v]) or (fu == fv and abs(ju - jv) <= 1):
+                continue
+            seg.append((u, v))
+    tip_seg = [(f, v) for f in range(num_fingers) for v in range(n)
+               if keep[v] and v // num_joints != f]
+    tip_tip = [(a, b) for a in range(num_fingers) for b in range(a + 1, num_fingers)]
+    return seg, tip_seg, tip_tip
+
+
+def rule_link_collision(ctx: GraspContext) -> jax.Array:
+    """Self-collision of the link capsules (any hand): no two links and no fingertips overlap.
+
+    Links are capsules of radius ``link_radius`` around their segments.  Fails when two
+    capsules overlap (Ericson segment-segment distance below the sum of their radii;
+    adjacent links of one finger are skipped, non-adjacent ones of the same finger are
+    checked), when a fingertip sphere overlaps a link of another finger, or two fingertip
+    spheres overlap.  Zero-length links are merged into the next link (see
+    :func:`collision_pairs`); for the Salisbury hand this leaves 12 link pairs, 12 tip-link
+    pairs and 3 tip pairs.
+    """
+    hand = ctx.hand
+    starts, ends = _segments(ctx)
+    f, j = hand.num_fingers, len(starts)
+    seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand))
+    t = _tips(ctx)
+    shared = jnp.ndim(hand.link_radius) == 0 and jnp.ndim(hand.fingertip_radius) == 0
+    rl, rt = hand.link_radius, hand.fingertip_radius
+    # one elementwise evaluation per checked pair (slices of the [F] components): no
+    # gathers, and none of the pairs that a broadcast [F, F] block would add
+    at = lambda v, i: tuple(x[..., i] for x in v)
+    ok = jnp.asarray(True)
+    for u, v in seg:
+        (fu, ju), (fv, jv) = divmod(u, j), divmod(v, j)
+        d2 = segment_distance2_c(at(starts[ju], fu), at(ends[ju], fu),
+                                 at(starts[jv], fv), at(ends[jv], fv))
+        need = 2.0 * rl if shared else _link_radius(hand, fu, ju) + _link_radius(hand, fv, jv)
+        ok = ok & (d2 >= jnp.square(need))
+    for fu, v in tip_seg:
+        fv, jv = divmod(v, j)
+        d2 = point_segment_distance2_c(at(t, fu), at(starts[jv], fv), at(ends[jv], fv))
+        need = rt + rl if shared else _tip_radius(hand, fu) + _link_radius(hand, fv, jv)
+        ok = ok & (d2 >= jnp.square(need))
+    for a, b in tip_tip:
+        diff = tuple(x[..., a] - x[..., b] for x in t)
+        need = 2.0 * rt if shared else _tip_radius(hand, a) + _tip_radius(hand, b)
+        ok = ok & (dot_c(diff, diff) >= jnp.square(need))
+    return ok
+
+
+def rule_fingertip_penetration(ctx: GraspContext) -> jax.Array:
+    """Fingertips may sink at most ``max_penetration`` into the object (paper 4.6).
+
+    Penetration = ``fingertip_radius - signed_distance(object, tip)``; fails when it exceeds
+    ``params.max_penetration`` for any finger.
+    """
+    sdf = ctx.obj.query_signed_distance(sphere_query(ctx))
+    pen = ctx.hand.fingertip_radius - sdf
+    return jnp.all(pen <= ctx.params.max_penetration)
+
+
+def _palm_clearance(planes, x):
+    """Per palm solid ``p`` the clearance ``max_k (n_pk . x - d_pk)`` of points ``x`` (component
+    form): positive outside the solid (the distance to the nearest face plane), in.  Constant
+    planes are folded: a zero coefficient drops out and ``(0, 0, 1, 0)`` gives ``z`` itself."""
+    known = static_value(planes)
+    out = []
+    for p in range(planes.shape[0]):
+        best = None
+        for k in range(planes.shape[1]):
+            if known is not None:
+                row = known[p, k]
+                if not row[:3].any():
+                    continue  # a padding row never bounds the solid
+                val = None
+                for i in range(3):
+                    c = float(row[i])
+                    term = None if c == 0.0 else (x[i] if c == 1.0 else c * x[i])
+                    if term is not None:
+                        val = term if val is None else val + term
+                if row[3] != 0.0:
+                    val = val - float(row[3])
+            else:
+                val = (planes[p, k, 0] * x[0] + planes[p, k, 1] * x[1]
+                       + planes[p, k, 2] * x[2] - planes[p, k, 3])
+            best = val if best is None else jnp.maximum(best, val)
+        if best is not None:
+            out.append(best)
+    return out
+
+
+def rule_palm(ctx: GraspContext) -> jax.Array:
+    """Nothing goes through the palm (the hand's ``palm_planes`` solids).
+
+    Every link end (joints past the first and fingertip centres) lies at least
+    ``params.palm_clearance`` outside every palm solid and every fingertip sphere lies
+    outside it (clearance ``>= fingertip_radius``).  The clearance of a point is the largest
+    signed distance to the solid's face planes (exact for the Salisbury half-space; for a
+    polytope a lower bound of the distance near its edges).  Satisfied for a hand without a
+    palm.
+    """
+    planes = ctx.hand.palm_planes
+    _, ends = _segments(ctx)
+    links_ok = jnp.asarray(True)
+    for e in ends:
+        for c in _palm_clearance(planes, e):
+            links_ok = links_ok & jnp.all(c >= ctx.params.palm_clearance)
+    tips_ok = jnp.asarray(True)
+    for c in _palm_clearance(planes, _tips(ctx)):
+        tips_ok = tips_ok & jnp.all(c >= ctx.hand.fingertip_radius)
+    return links_ok & tips_ok
+
+
+def _static_greater(x, y) -> bool:
+    """True when ``x`` and ``y`` are known at trace time and ``x > y`` everywhere."""
+    x, y = static_value(x), static_value(y)
+    return x is not None and y is not None and bool(np.all(x > y))
+
+
+def rule_link_penetration(ctx: GraspContext) -> jax.Array:
+    """No link capsule sinks deeper than ``max_link_depth`` into the object.
+
+    For every link segment (axis from joint ``j`` to joint ``j + 1``; the distal one up to
+    where the fingertip sphere covers the capsule, ``sqrt(r_tip^2 - r_link^2)`` before the
+    fingertip centre) the smallest signed distance of its axis to the object must be at least
+    ``need = link_radius - max_link_depth``.  Links are rigid: the default allows 1/32 in
+    (0.8 mm); the soft fingertip has its own limit, ``max_penetration``.
+
+    With ``need > 0`` known at trace time (the usual case) the test is the exact squared
+    outside distance ``>= need^2`` (:meth:`~jaxgrasp.objects.Box.segment_gap2_c`); otherwise
+    (a depth allowance of a whole link radius or more, or traced parameters) the signed
+    distance (:meth:`~jaxgrasp.objects.Box.segment_signed_distance_c`).  Zero-length links
+    (the Salisbury yaw link, a point at the proximal joint, which starts the next link) are
+    skipped.
+    """
+    obj, hand = ctx.obj, ctx.hand
+    starts, ends = _segments(ctx)
+    lengths = static_link_lengths(hand)
+    ok = jnp.asarray(True)
+    last = len(starts) - 1
+    for j, (s, e) in enumerate(zip(starts, ends, strict=True)):
+        if j < last and lengths is not None and np.all(lengths[:, j] == 0.0):
+            continue  # a point link (Salisbury yaw) is the start of the next link
+        r_link = _link_radius(hand, slice(None), j)
+        need = r_link - ctx.params.max_link_depth
+        # a capsule that may only sink less than its radius (need > 0) is the exact outside
+        # distance; a deeper allowance needs the signed depth
+        exact = _static_greater(r_link, ctx.params.max_link_depth)
+        trim = None
+        if j == last:  # stop where the fingertip sphere covers the capsule
+            trim = jnp.sqrt(jnp.maximum(jnp.square(hand.fingertip_radius)
+                                        - jnp.square(r_link), 0.0))
+        if exact:
+            ok = ok & jnp.all(obj.segment_gap2_c(s, e, trim) >= jnp.square(need))
+        else:
+            ok = ok & jnp.all(obj.segment_signed_distance_c(s, e, trim) >= need)
+    return ok
+
+
+RULES: dict[str, Callable[[GraspContext], jax.Array]] = {
+    "fingertip_separation": rule_fingertip_separation,
+    "finger_order": rule_finger_order,
+    "thumb_opposition": rule_thumb_opposition,
+    "link_collision": rule_link_collision,
+    "fingertip_penetration": rule_fingertip_penetration,
+    "link_penetration": rule_link_penetration,
+    "palm": rule_palm,
+}
+
+DEFAULT_RULES: tuple[str, ...] = tuple(RULES)
+
+
+def feasibility(ctx: GraspContext, rules: Sequence[str] | None = None,
+                extra_rules: Mapping[str, Callable] | None = None):
+    """Overall feasibility and the per-rule results.
+
+    Args:
+        ctx: the grasp context.
+        rules: names from :data:`RULES` to apply (default: all, :data:`DEFAULT_RULES`).
+        extra_rules: own rules ``name -> fn(ctx) -> bool`` (True = satisfied).
+
+    Returns:
+        ``(feasible, reasons)``: ``feasible`` a bool scalar (all rules satisfied) and
+        ``reasons`` a dict ``name -> bool`` (True = the rule is satisfied).
+    """
+    rules = DEFAULT_RULES if rules is None else tuple(rules)
+    unknown = [r for r in rules if r not in RULES]
+    if unknown:
+        raise ValueError(f"unknown rules {unknown}; valid rules: {sorted(RULES)}")
+    fns = {name: RULES[name] for name in rules}
+    fns.update(dict(extra_rules or {}))
+    reasons = {name: jnp.asarray(fn(ctx), dtype=bool) for name, fn in fns.items()}
+    feasible = jnp.asarray(True)
+    for v in reasons.values():
+        feasible = feasible & v
+    return feasible, reasons

@@ -1,0 +1,233 @@
+"""The fitness terms: one pure function ``term(ctx: GraspContext) -> scalar`` per component.
+
+The paper's components (Fernandez & Walker, s. 4) and literature and physics-derived terms
+that are weighted 0 unless asked for.  Terms read the hand, its kinematics and the virtual
+spheres' query through the object interface (:mod:`jaxgrasp.objects`), never the shape of the
+object itself.  Units: inches, square inches, radians, counts.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+
+from jaxgrasp import metrics
+from jaxgrasp.geometry import atan2_nonneg, dot_c
+from jaxgrasp.kinematics import parts_of
+
+if TYPE_CHECKING:
+    from jaxgrasp.fitness import GraspContext
+
+__all__ = [
+    "sphere_area_term",
+    "triangle_area",
+    "angle_spread",
+    "contact_planes",
+    "raccoon_angle",
+    "epsilon",
+    "grasp_isotropy",
+    "face_margin",
+    "squeeze_rotation",
+    "all_spheres_touch",
+    "triangle_fingers",
+    "WORST_ANGLE_SPREAD",
+    "TERMS",
+    "DEFAULT_WEIGHTS",
+]
+
+#: Angle spread of a degenerate triangle (angles ``(0, 0, pi)``), rad.
+WORST_ANGLE_SPREAD = math.pi * math.sqrt(2.0) / 3.0
+
+
+# ----------------------------------------------------------------------------- shared reads
+
+
+def kin_parts(ctx: GraspContext):
+    """The context's kinematics in component form (its ``parts``, or slices of ``kin``)."""
+    return ctx.parts if ctx.parts is not None else parts_of(ctx.kin)
+
+
+def sphere_query(ctx: GraspContext):
+    """The object's query of the virtual spheres (``ctx.geom``, or computed now)."""
+    if ctx.geom is not None:
+        return ctx.geom
+    p = kin_parts(ctx)
+    return ctx.obj.sphere_query(p.tips, p.dirs, ctx.params.sphere_radius)
+
+
+def _reach2(ctx: GraspContext, query) -> jax.Array:
+    """``[F]`` squared contact reach ``max(R - contact_depth, 0)^2`` of each virtual sphere."""
+    return jnp.square(jnp.maximum(query.radius - ctx.params.contact_depth, 0.0))
+
+
+def all_spheres_touch(ctx: GraspContext) -> jax.Array:
+    """True when every virtual sphere touches the object (reaches ``contact_depth`` into its
+    surface; bool scalar)."""
+    q = sphere_query(ctx)
+    return jnp.all(ctx.obj.query_surface_distance2(q) < _reach2(ctx, q))
+
+
+def triangle_fingers(ctx: GraspContext) -> tuple[int, int, int]:
+    """The fingertips ``(a, b, c)`` of the triangle terms: ``params.finger_roles`` when given,
+    else the hand's declared ``(finger 1, finger 2, thumb)``, else fingertips ``(0, 1, 2)``."""
+    if ctx.params.finger_roles is not None:
+        return tuple(ctx.params.finger_roles)
+    declared = ctx.hand.roles.triangle
+    return declared if declared is not None else (0, 1, 2)
+
+
+def _triangle(ctx: GraspContext):
+    f1, f2, th = triangle_fingers(ctx)
+    t = kin_parts(ctx).tips
+    a, b, c = (tuple(v[..., i] for v in t) for i in (f1, f2, th))
+    ab = tuple(v - u for u, v in zip(a, b, strict=True))
+    ac = tuple(v - u for u, v in zip(a, c, strict=True))
+    bc = tuple(v - u for u, v in zip(b, c, strict=True))
+    cr = (ab[1] * ac[2] - ab[2] * ac[1], ab[2] * ac[0] - ab[0] * ac[2],
+          ab[0] * ac[1] - ab[1] * ac[0])
+    two_s = jnp.sqrt(dot_c(cr, cr))  # 2 * area; sqrt(0) = 0 is value-safe
+    return two_s, ab, ac, bc
+
+
+# ----------------------------------------------------------------------------- the paper's
+
+
+def sphere_area_term(ctx: GraspContext) -> jax.Array:
+    """Virtual spheres (paper 4.1): total object surface area inside the fingertip spheres.
+
+    ``sum_f area(surface ∩ sphere(tip_f, R_f))``, in^2 (one sphere per finger, centred on the
+    fingertip centre, radius ``params.sphere_radius``).  ``params.thick_box`` lets the object
+    use a cheaper exact form (:meth:`jaxgrasp.objects.Box.query_sphere_area`).  Maximise.
+    """
+    return ctx.obj.query_sphere_area(sphere_query(ctx), ctx.params.sphere_radius,
+                                     ctx.params.thick_box)
+
+
+def triangle_area(ctx: GraspContext) -> jax.Array:
+    """Triangle area (paper 4.2): ``|(b - a) × (c - a)| / 2`` of three fingertips, in^2.
+
+    The vertices are the fingertips of :func:`triangle_fingers`.  With
+    ``params.contact_gate`` it is 0 unless every virtual sphere touches the object.  Maximise.
+    """
+    two_s, _, _, _ = _triangle(ctx)
+    counts = ~jnp.asarray(ctx.params.contact_gate, bool) | all_spheres_touch(ctx)
+    return jnp.where(counts, 0.5 * two_s, 0.0)
+
+
+def angle_spread(ctx: GraspContext) -> jax.Array:
+    """Triangle angles (paper 4.3): population std of the fingertip triangle's angles, rad.
+
+    Angles via ``atan2(|AB × AC|, AB · AC)`` (the cross norm is the same ``2 S`` at every
+    vertex): ``alpha = atan2(2S, AB·AC)``, ``beta = atan2(2S, -AB·BC)``,
+    ``gamma = pi - alpha - beta``; ``std = sqrt(mean((theta - pi/3)^2))``.  Equilateral -> 0.
+    Degenerate triangles (collinear or coincident tips) give angles ``(0, 0, pi)``, the
+    largest spread ``pi sqrt(2)/3``, as does a grasp with ``params.contact_gate`` whose
+    spheres do not all touch the object.  Minimise (default weight -1).
+    """
+    two_s, ab, ac, bc = _triangle(ctx)
+    alpha = jnp.arctan2(two_s, dot_c(ab, ac))
+    beta = jnp.arctan2(two_s, -dot_c(ab, bc))
+    gamma = math.pi - alpha - beta
+    third = math.pi / 3.0
+    var = (jnp.square(alpha - third) + jnp.square(beta - third) + jnp.square(gamma - third)) / 3.0
+    spread = jnp.sqrt(jnp.maximum(var, 0.0))
+    counts = ~jnp.asarray(ctx.params.contact_gate, bool) | all_spheres_touch(ctx)
+    return jnp.where(counts, spread, WORST_ANGLE_SPREAD)
+
+
+def contact_planes(ctx: GraspContext) -> jax.Array:
+    """Multiple object planes (paper 4.4): number of surface planes the virtual spheres touch.
+
+    A plane is touched when the sphere reaches ``params.contact_depth`` past it (for a box:
+    the distance from the centre to the face *rectangle* is below ``R - contact_depth``; with
+    depth 0 a positive disc ∩ face area).  Per sphere the count is capped at
+    ``params.max_planes_per_sphere`` (3); summed over fingers (maximum 9 for three fingers).
+    Count (float).  Maximise.
+    """
+    q = sphere_query(ctx)
+    count = ctx.obj.query_planes_within(q, _reach2(ctx, q))
+    return jnp.sum(jnp.minimum(count, ctx.params.max_planes_per_sphere))
+
+
+def raccoon_angle(ctx: GraspContext) -> jax.Array:
+    """Raccoon grasping (paper 4.5): angle between each distal link and the surface it touches.
+
+    The surface a finger touches and its normal ``n`` come from the object
+    (:meth:`~jaxgrasp.objects.Box.query_normal_split`; a box: the face nearest the fingertip
+    centre).  The angle between the distal direction ``u`` and that surface is
+    ``asin(|u · n|)`` in ``[0, pi/2]`` (``pi/2`` = perpendicular to the surface), computed as
+    the well-conditioned ``atan2(|u · n|, |u - (u · n) n|)``.  Fingers whose virtual sphere
+    touches no surface contribute 0.  Sum over fingers, rad (maximum ``F pi/2``).  Maximise.
+    """
+    q = sphere_query(ctx)
+    un2, ut2 = ctx.obj.query_normal_split(q)
+    angle = atan2_nonneg(jnp.sqrt(un2), jnp.sqrt(ut2))                      # = asin(|u . n|)
+    touching = ctx.obj.query_surface_distance2(q) < _reach2(ctx, q)
+    return jnp.sum(jnp.where(touching, angle, 0.0))
+
+
+# ----------------------------------------------------------------------------- literature
+
+
+def epsilon(ctx: GraspContext) -> jax.Array:
+    """Signed Ferrari-Canny Q1 of the fingertip contacts (dimensionless; maximise):
+    :func:`jaxgrasp.metrics.epsilon_from_context`."""
+    return metrics.epsilon_from_context(ctx)
+
+
+def grasp_isotropy(ctx: GraspContext) -> jax.Array:
+    """Least singular value of the fingertip grasp matrix (dimensionless; maximise):
+    :func:`jaxgrasp.metrics.isotropy_from_context`."""
+    return metrics.isotropy_from_context(ctx)
+
+
+def face_margin(ctx: GraspContext) -> jax.Array:
+    """Face contact: how far inside its facet each touching fingertip's contact point lies.
+
+    ``sum_f min(margin_f, metrics.FACE_MARGIN_CAP)`` over the fingertips that touch the object
+    (:meth:`~jaxgrasp.objects.Box.contact_margin`: for a box the distance of the closest box
+    point to the boundary of the fingertip's face; 0 on an edge or corner), in; at most
+    ``F * FACE_MARGIN_CAP``.  Maximise: fingertips on edges and corners roll off as soon as the
+    hold test squeezes.
+    """
+    return metrics.face_margin_from_context(ctx)
+
+
+def squeeze_rotation(ctx: GraspContext) -> jax.Array:
+    """Squeeze balance: the object rotation the hold test's squeeze is predicted to cause.
+
+    Linear compliance model of :func:`jaxgrasp.metrics.squeeze_response` (position-servo
+    fingers pushing ``metrics.SQUEEZE_DEPTH_IN`` into the object along the contact normals;
+    the free object settles where the fingertip forces balance), rad in
+    ``[0, metrics.SQUEEZE_MAX_ROTATION]``; 0 when no fingertip touches.  Minimise (give it
+    a negative weight): the hold test fails at 15 degrees.
+    """
+    return metrics.squeeze_rotation_from_context(ctx)
+
+
+TERMS: dict[str, Callable[[GraspContext], jax.Array]] = {
+    "sphere_area": sphere_area_term,
+    "triangle_area": triangle_area,
+    "angle_spread": angle_spread,
+    "contact_planes": contact_planes,
+    "raccoon_angle": raccoon_angle,
+    # literature metrics, weight 0 unless asked for
+    "epsilon": epsilon,
+    "grasp_isotropy": grasp_isotropy,
+    # physics-derived terms, weight 0 unless asked for (docs/physics.md, "Why grasps fail")
+    "face_margin": face_margin,
+    "squeeze_rotation": squeeze_rotation,
+}
+
+#: The paper's plain sum, with the angle spread negated so that a small spread is rewarded.
+DEFAULT_WEIGHTS: dict[str, float] = {
+    "sphere_area": 1.0,
+    "triangle_area": 1.0,
+    "angle_spread": -1.0,
+    "contact_planes": 1.0,
+    "raccoon_angle": 1.0,
+}
