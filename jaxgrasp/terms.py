@@ -71,17 +71,24 @@ def all_spheres_touch(ctx: GraspContext) -> jax.Array:
     return jnp.all(ctx.obj.query_surface_distance2(q) < _reach2(ctx, q))
 
 
-def triangle_fingers(ctx: GraspContext) -> tuple[int, int, int]:
+def triangle_fingers(ctx: GraspContext) -> tuple[int, int, int] | None:
     """The fingertips ``(a, b, c)`` of the triangle terms: ``params.finger_roles`` when given,
-    else the hand's declared ``(finger 1, finger 2, thumb)``, else fingertips ``(0, 1, 2)``."""
+    else the hand's declared ``(finger 1, finger 2, thumb)``, else fingertips ``(0, 1, 2)``;
+    ``None`` for a hand of fewer than three fingers."""
     if ctx.params.finger_roles is not None:
         return tuple(ctx.params.finger_roles)
     declared = ctx.hand.roles.triangle
-    return declared if declared is not None else (0, 1, 2)
+    if declared is not None:
+        return declared
+    return (0, 1, 2) if ctx.hand.num_fingers >= 3 else None
 
 
 def _triangle(ctx: GraspContext):
-    f1, f2, th = triangle_fingers(ctx)
+    """``(2 S, AB, AC, BC)`` of the fingertip triangle (component form), or ``None``."""
+    fingers = triangle_fingers(ctx)
+    if fingers is None:
+        return None
+    f1, f2, th = fingers
     t = kin_parts(ctx).tips
     a, b, c = (tuple(v[..., i] for v in t) for i in (f1, f2, th))
     ab = tuple(v - u for u, v in zip(a, b, strict=True))
@@ -110,10 +117,14 @@ def sphere_area_term(ctx: GraspContext) -> jax.Array:
 def triangle_area(ctx: GraspContext) -> jax.Array:
     """Triangle area (paper 4.2): ``|(b - a) × (c - a)| / 2`` of three fingertips, in^2.
 
-    The vertices are the fingertips of :func:`triangle_fingers`.  With
-    ``params.contact_gate`` it is 0 unless every virtual sphere touches the object.  Maximise.
+    The vertices are the fingertips of :func:`triangle_fingers` (0 for a hand of fewer than
+    three fingers).  With ``params.contact_gate`` it is 0 unless every virtual sphere touches
+    the object.  Maximise.
     """
-    two_s, _, _, _ = _triangle(ctx)
+    tri = _triangle(ctx)
+    if tri is None:
+        return jnp.zeros((), ctx.kin.fingertips.dtype)
+    two_s, _, _, _ = tri
     counts = ~jnp.asarray(ctx.params.contact_gate, bool) | all_spheres_touch(ctx)
     return jnp.where(counts, 0.5 * two_s, 0.0)
 
@@ -126,9 +137,13 @@ def angle_spread(ctx: GraspContext) -> jax.Array:
     ``gamma = pi - alpha - beta``; ``std = sqrt(mean((theta - pi/3)^2))``.  Equilateral -> 0.
     Degenerate triangles (collinear or coincident tips) give angles ``(0, 0, pi)``, the
     largest spread ``pi sqrt(2)/3``, as does a grasp with ``params.contact_gate`` whose
-    spheres do not all touch the object.  Minimise (default weight -1).
+    spheres do not all touch the object, or a hand of fewer than three fingers.  Minimise
+    (default weight -1).
     """
-    two_s, ab, ac, bc = _triangle(ctx)
+    tri = _triangle(ctx)
+    if tri is None:
+        return jnp.full((), WORST_ANGLE_SPREAD, ctx.kin.fingertips.dtype)
+    two_s, ab, ac, bc = tri
     alpha = jnp.arctan2(two_s, dot_c(ab, ac))
     beta = jnp.arctan2(two_s, -dot_c(ab, bc))
     gamma = math.pi - alpha - beta

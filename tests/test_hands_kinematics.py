@@ -149,3 +149,157 @@ def test_padded_finger_with_fewer_joints():
     kin = FK1(hand, jnp.array([[np.pi / 2, 0.0, 0.0]]))
     np.testing.assert_allclose(kin.fingertips[0], [2, 0, 0], atol=1e-6)
     assert np.all(np.isfinite(np.asarray(kin.distal_directions)))
+
+
+# ----------------------------------------------------------------------------- hands as data
+
+
+def test_salisbury_declares_roles_and_palm_and_tree_map_keeps_them():
+    from jaxgrasp.hands import PALM_BELOW_Z0, FingerRoles
+
+    hand = salisbury_hand()
+    assert hand.roles == FingerRoles(thumb=2, fingers=(0, 1))
+    assert hand.roles.triangle == (0, 1, 2)
+    np.testing.assert_array_equal(hand.palm_planes, PALM_BELOW_Z0)
+    mapped = jax.tree.map(lambda x: x * 1, hand)
+    assert mapped.roles == hand.roles and len(jax.tree.leaves(hand)) == 10
+    assert FingerRoles().triangle is None and FingerRoles(thumb=1, fingers=(0,)).triangle is None
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(roles="thumb"), "FingerRoles"),
+    (dict(roles=None, palm_planes=np.zeros((1, 1, 3))), "palm_planes"),
+    (dict(palm_planes=[[[0, 0, 0, 1.0]]]), "non-zero normals"),
+    (dict(link_radius=[0.1, 0.1]), "link_radius"),
+])
+def test_make_hand_validates_palm_roles_and_radii(bad, match):
+    from jaxgrasp.hands import FingerRoles
+
+    kw = dict(base_positions=[[0, 0, 0]], base_rotations=[np.eye(3)],
+              joint_axes=[[[0, 1, 0], [0, 1, 0]]], joint_offsets=[[[0, 0, 0], [0, 0, 1]]],
+              tip_offset=[[0, 0, 1]], lower=[[-1, -1]], upper=[[1, 1]], link_radius=0.1,
+              fingertip_radius=0.1)
+    kw.update(bad)
+    with pytest.raises(ValueError, match=match):
+        make_hand(**kw)
+    with pytest.raises(ValueError, match="distinct fingers"):
+        make_hand(**{**kw, "palm_planes": None, "link_radius": 0.1,
+                     "roles": FingerRoles(thumb=3)})
+
+
+def _four_finger_hand(roles=None):
+    """Four fingers of 2, 3, 2 and 2 joints (padded to 3) around a box-shaped palm."""
+    from jaxgrasp.hands import Finger, hand_from_fingers
+
+    fingers = []
+    for k, (x, y) in enumerate([(-1.2, 0.9), (-1.2, 0.0), (-1.2, -0.9), (1.2, 0.0)]):
+        n = 3 if k == 1 else 2
+        axes = [[0, 1, 0]] * n if n == 2 else [[0, 0, 1], [0, 1, 0], [0, 1, 0]]
+        offsets = [[0, 0, 0.2], [0, 0, 1.5]] if n == 2 else [[0, 0, 0.2], [0, 0, 0], [0, 0, 1.5]]
+        fingers.append(Finger(
+            base_position=[x, y, 0.0], joint_axes=axes, joint_offsets=offsets,
+            tip_offset=[0, 0, 1.2], lower=[-1.2] * n, upper=[1.2] * n,
+            link_radius=0.2 + 0.01 * k, fingertip_radius=0.3 + 0.01 * k,
+            base_rotation=rot_z_deg(180.0 if x > 0 else 0.0)))
+    palm = [[[0, 0, 1, 0.0], [0, 0, -1, 0.5], [1, 0, 0, 1.5], [-1, 0, 0, 1.5],
+             [0, 1, 0, 1.2], [0, -1, 0, 1.2]]]
+    return hand_from_fingers(fingers, palm_planes=palm, roles=roles), fingers
+
+
+def rot_z_deg(deg):
+    from jaxgrasp.hands import rot_z
+
+    return rot_z(np.deg2rad(deg))
+
+
+def test_hand_from_fingers_pads_without_changing_the_chains():
+    hand, fingers = _four_finger_hand()
+    assert hand.lower.shape == (4, 3) and hand.link_radius.shape == (4, 3)
+    np.testing.assert_array_equal(hand.lower[0, 0], 0.0)
+    np.testing.assert_array_equal(hand.upper[0, 0], 0.0)  # the padding joint is fixed
+    rng = np.random.default_rng(5)
+    q = rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper), (8, 4, 3))
+    kin = FK(hand, jnp.asarray(q, jnp.float32))
+    for i in range(8):
+        for f, fg in enumerate(fingers):
+            n = len(fg.lower)
+            joints, tips = fk_reference([fg.base_position], [fg.base_rotation],
+                                        [fg.joint_axes], [fg.joint_offsets], [fg.tip_offset],
+                                        q[i, f:f + 1, 3 - n:])
+            np.testing.assert_allclose(kin.fingertips[i, f], tips[0], atol=5e-5)
+            np.testing.assert_allclose(kin.joint_positions[i, f, 3 - n:], joints[0], atol=5e-5)
+
+
+def test_any_hand_runs_through_the_fitness_jit_vmap_equal_plain():
+    """A 4-finger hand with padded 2-joint fingers, per-finger radii, a box palm and no
+    roles: every term and rule runs; jit and vmap equal plain calls."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    box = Box((1.5, 1.5, 1.5), position=(0.0, 0.0, 2.6))
+    rng = np.random.default_rng(6)
+    q = jnp.asarray(rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper), (6, 4, 3)),
+                    jnp.float32)
+
+    def one(q):
+        ctx = fit.make_context(hand, q, box, fit.FitnessParams(sphere_radius=0.3))
+        terms = {name: fn(ctx) for name, fn in fit.TERMS.items()}
+        return terms, fit.feasibility(ctx)[1]
+
+    batched = jax.jit(jax.vmap(one))(q)
+    for i in (0, 3):
+        plain = one(q[i])
+        jitted = jax.jit(one)(q[i])
+        for name in plain[0]:
+            tol = 2e-3 if name == "squeeze_rotation" else 1e-5
+            np.testing.assert_allclose(plain[0][name], batched[0][name][i], rtol=tol, atol=tol)
+            np.testing.assert_allclose(plain[0][name], jitted[0][name], rtol=tol, atol=tol)
+            assert np.isfinite(float(plain[0][name])), name
+        for name in plain[1]:
+            assert bool(plain[1][name]) == bool(batched[1][name][i]) == bool(jitted[1][name])
+    # no roles: the layout rules do not apply, the others do
+    assert np.all(np.asarray(batched[1]["finger_order"]))
+    assert np.all(np.asarray(batched[1]["thumb_opposition"]))
+
+
+def test_roles_free_hand_gets_the_generic_rules():
+    from jaxgrasp import fitness as fit
+    from jaxgrasp.hands import FingerRoles
+    from jaxgrasp.objects import Box
+
+    paper = salisbury_hand()
+    free = paper._replace(roles=FingerRoles())
+    box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 3.0))
+    rng = np.random.default_rng(8)
+    q = jnp.asarray(rng.uniform(np.asarray(paper.lower), np.asarray(paper.upper),
+                                (200, 3, 3)), jnp.float32)
+
+    def rules(hand):
+        return jax.jit(jax.vmap(lambda q: fit.feasibility(fit.make_context(hand, q, box))[1]))(q)
+
+    with_roles, without = rules(paper), rules(free)
+    assert not np.all(np.asarray(with_roles["finger_order"]))
+    assert not np.all(np.asarray(with_roles["thumb_opposition"]))
+    assert np.all(np.asarray(without["finger_order"]))
+    assert np.all(np.asarray(without["thumb_opposition"]))
+    for name in ("fingertip_separation", "link_collision", "palm", "fingertip_penetration",
+                 "link_penetration"):
+        np.testing.assert_array_equal(with_roles[name], without[name], err_msg=name)
+        assert not np.all(np.asarray(without[name])) or name == "fingertip_penetration"
+
+
+def test_palm_rule_reads_the_declared_palm():
+    from jaxgrasp import fitness as fit
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 4.0))
+    up = jnp.zeros((4, 3))
+    into = up.at[0, 1].set(1.2).at[0, 2].set(1.2)  # finger 0 folds its tip into the palm
+    palm = jax.jit(lambda q: fit.feasibility(fit.make_context(hand, q, box), ["palm"])[0])
+    assert bool(palm(up))
+    assert not bool(palm(into))
+    # the same hand without a palm: nothing to hit
+    no_palm = hand._replace(palm_planes=np.zeros((0, 1, 4), np.float32))
+    assert bool(fit.feasibility(fit.make_context(no_palm, into, box), ["palm"])[0])
