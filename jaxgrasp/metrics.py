@@ -53,6 +53,45 @@ from jaxgrasp.geometry import safe_normalize
 from jaxgrasp.objects import box_contacts, box_face_margins
 from jaxgrasp.units import INCHES_PER_METRE
 
+__all__ = [
+    "ContactModel",
+    "DEFAULT_MODEL",
+    "DEXGRASPBENCH_TORSIONAL_IN",
+    "DEFAULT_NUM_DIRECTIONS",
+    "EMPTY_Q1",
+    "box_torque_scale",
+    "contact_frames",
+    "grasp_matrix",
+    "smallest_eigenpair",
+    "min_singular_value",
+    "primitive_wrenches",
+    "wrench_directions",
+    "support_function",
+    "epsilon_quality",
+    "force_closure",
+    "contacts_from_box",
+    "epsilon_term",
+    "grasp_isotropy_term",
+    "grasp_contacts",
+    "epsilon_from_context",
+    "isotropy_from_context",
+    "fingertip_jacobians",
+    "squeeze_response",
+    "squeeze_from_context",
+    "squeeze_rotation_from_context",
+    "face_margins",
+    "face_margin_from_context",
+    "FITNESS_NUM_DIRECTIONS",
+    "FITNESS_REFINE_STARTS",
+    "FITNESS_REFINE_STEPS",
+    "SQUEEZE_DEPTH_IN",
+    "SQUEEZE_DAMPING_IN",
+    "SQUEEZE_TORSION_LEVER_IN",
+    "SQUEEZE_ITERATIONS",
+    "SQUEEZE_MAX_ROTATION",
+    "FACE_MARGIN_CAP",
+]
+
 Array = jax.Array
 
 #: DexGraspBench's MuJoCo torsional friction (0.02 m, a length) in inches (= 0.787 in).
@@ -190,8 +229,8 @@ def smallest_eigenpair(a: Array, sweeps: int = 8) -> tuple[Array, Array]:
     ``a [..., n, n]`` (small static ``n``) by cyclic Jacobi rotations in plain arithmetic.
 
     No LAPACK call: on XLA:CPU two batched ``eigh`` custom calls that run at the same time
-    each wait for their sub-tasks in the intra-op thread pool, and with 2 threads both wait
-    forever (seen as a 0 % CPU hang of the test suite on the 2-core machine, jax 0.10.2).
+    each wait for their sub-tasks in the intra-op thread pool, and with 2 threads both can
+    wait forever.
     ``sweeps`` sweeps of ``n (n - 1) / 2`` rotations each; Jacobi converges quadratically, and
     8 sweeps reach float32 precision for ``n = 6`` (tests compare with float64 LAPACK).
     """
@@ -613,9 +652,9 @@ def _inv3_spd(a: Array) -> Array:
 
 def _solve_spd(a: Array, b: Array) -> Array:
     """``a^-1 b`` for a symmetric positive-definite ``[n, n]`` matrix (small, static ``n``)
-    by an unrolled Cholesky factorisation: plain arithmetic, no LAPACK call (XLA's CPU
-    LAPACK custom call inside batched searches is slower for 6 x 6 systems, and was seen
-    to hang a 2-core run); pivots are clamped positive, so the result is always finite."""
+    by an unrolled Cholesky factorisation: plain arithmetic, no LAPACK custom call (see
+    :func:`smallest_eigenpair`); pivots are clamped positive, so the result is always
+    finite."""
     n = a.shape[-1]
     L = [[None] * n for _ in range(n)]
     for i in range(n):

@@ -32,6 +32,22 @@ import numpy as np
 
 from jaxgrasp.units import METRES_PER_INCH
 
+__all__ = [
+    "INCH",
+    "OBJECT_BODY",
+    "DIRECTIONS",
+    "ValidationConfig",
+    "DirectionResult",
+    "ValidationResult",
+    "hand_mjcf",
+    "model_from",
+    "mujoco_positions",
+    "check_positions",
+    "squeeze_targets",
+    "validate_grasp",
+    "validate_many",
+]
+
 INCH = METRES_PER_INCH  # metres per inch
 OBJECT_BODY = "object"
 DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
