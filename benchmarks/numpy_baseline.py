@@ -90,7 +90,8 @@ def make_problem(problem=None, box=None, dtype=np.float32) -> NumpyGrasp:
     prm, hand = problem.params, problem.hand
     if dict(problem.weights) != DEFAULT_WEIGHTS or tuple(problem.rules) != DEFAULT_RULES \
             or problem.extra_terms or problem.extra_rules \
-            or tuple(prm.finger_roles) != (0, 1, 2) or not bool(prm.contact_gate):
+            or tuple(prm.finger_roles or hand.roles.triangle or ()) != (0, 1, 2) \
+            or not bool(prm.contact_gate):
         raise ValueError("the NumPy baseline implements only the paper's default fitness")
     if np.ndim(prm.sphere_radius) != 0:
         raise ValueError("the NumPy baseline needs one scalar sphere radius")
