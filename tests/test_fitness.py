@@ -673,3 +673,25 @@ def test_link_penetration_exact_matches_signed_search(depth):
     exact, signed = np.asarray(exact), np.asarray(signed)
     assert 0 < exact.sum() < len(exact)
     assert np.mean(exact != signed) < 2e-3
+
+
+def test_context_is_plain_data_a_tree_map_keeps_every_term():
+    """Everything terms share is a field of the context: a ``tree_map`` copy (which drops any
+    attribute a pytree node does not flatten) gives the same values, jitted as one program."""
+    box = Box((1.0, 1.0, 6.0), (0.0, 0.0, 3.75))
+    q = jnp.array([[0.15, -0.47, 2.02], [0.0, -0.63, 2.2], [1.31, -0.45, 1.97]])
+    params = FitnessParams(thick_box=True)
+
+    @jax.jit
+    def both(q, box):
+        ctx = fit.make_context(HAND, q, box, params)
+        copy = jax.tree.map(lambda x: x, ctx)
+        names = [n for n in fit.TERMS if n not in ("epsilon", "squeeze_rotation")]
+        return ({n: fit.TERMS[n](ctx) for n in names}, {n: fit.TERMS[n](copy) for n in names},
+                fit.feasibility(ctx)[1], fit.feasibility(copy)[1])
+
+    a, b, ra, rb = both(q, box)
+    for name in a:
+        assert float(a[name]) == float(b[name]), name
+    assert {k: bool(v) for k, v in ra.items()} == {k: bool(v) for k, v in rb.items()}
+    assert isinstance(fit.make_context(HAND, q, box).box, Box)  # the old field name reads
