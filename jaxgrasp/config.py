@@ -1,13 +1,15 @@
-"""Run settings: defaults, the paper's presets, TOML files and validation.
+"""Run settings of the CLI: defaults, the paper's presets, TOML files and validation.
 
 Precedence, lowest first: built-in defaults < preset < TOML file (``--config``) < command-line
 flags. Every value is validated here, so a bad setting fails with one clear ``ConfigError`` line
 before anything is compiled. Units: inches and degrees (``euler``) at this boundary.
+:func:`build` makes the problem and the search of a config.
 
 TOML layout (every key optional; unknown keys are errors)::
 
     preset = "long-vertical"
     hand = "salisbury"
+    objective = "paper"            # base weights: a name of jaxgrasp.objectives.OBJECTIVES
     [object]
     size = [1.0, 1.0, 6.0]         # full side lengths, in
     position = [0.0, 0.0, 3.75]    # box centre, hand frame, in
@@ -23,7 +25,7 @@ TOML layout (every key optional; unknown keys are errors)::
     seed = 0
     restarts = 1                   # independent searches; the best one is reported
     pick = "fitness"               # or "physics": the best restart that holds in MuJoCo
-    ...                            # every field of SearchSettings
+    ...                            # every key of SEARCH_KEYS
 """
 
 from __future__ import annotations
@@ -36,51 +38,32 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ConfigError", "OBJECTIVES", "PRESETS", "RunConfig", "SearchSettings", "load_toml",
-           "objective_weights", "resolve"]
+from jaxgrasp.evolve import SearchConfig
+from jaxgrasp.objectives import OBJECTIVES
+
+__all__ = ["ConfigError", "PRESETS", "RunConfig", "SEARCH_KEYS", "build", "euler_to_matrix",
+           "load_toml", "resolve", "validate"]
 
 
 class ConfigError(ValueError):
     """A setting is missing, malformed or out of range (one line, shown to the user as is)."""
 
 
-@dataclasses.dataclass(frozen=True)
-class SearchSettings:
-    """GA settings (see :class:`jaxgrasp.evolve.SearchConfig`); defaults follow the paper."""
-
-    population: int = 400
-    generations: int = 5000
-    seed: int = 0
-    num_elites: int = 2
-    tournament_size: int = 3
-    crossover: str = "subtree"
-    crossover_rate: float = 0.9
-    crossover_groups: int = 1
-    mutation: str = "gaussian"
-    mutation_rate: float = 1.0 / 9.0
-    mutation_scale: float = 0.1  # fraction of each joint's range, at generation 0
-    mutation_scale_final: float = 0.01  # annealed exponentially to this by the last generation
-    bounds: str = "reflect"
-    chunk: int = 250  # generations per compiled chunk (progress, checkpoints); no effect on results
-    restarts: int = 1  # independent searches (one batched call); the best one is reported
-    # which restart is reported: "fitness" (the engine's best) or "physics" (the best one, in
-    # the engine's ranking, that passes the MuJoCo hold test; needs restarts > 1)
-    pick: str = "fitness"
-
-    def to_dict(self) -> dict:
-        """The settings as a dict. ``restarts`` only when > 1 and ``pick`` only when not
-        "fitness", so that a single-search run writes (result.json, run_config.json) exactly
-        what versions without them wrote."""
-        d = dataclasses.asdict(self)
-        if d["restarts"] == 1:
-            del d["restarts"]
-        if d["pick"] == "fitness":
-            del d["pick"]
-        return d
+#: The keys of the ``[search]`` table (TOML, run_config.json, result.json), in their order:
+#: ``population`` is ``SearchConfig.population_size``, the GA keys are SearchConfig fields,
+#: the others the run's (:class:`RunConfig`).
+SEARCH_KEYS = ("population", "generations", "seed", "num_elites", "tournament_size",
+               "crossover", "crossover_rate", "crossover_groups", "mutation", "mutation_rate",
+               "mutation_scale", "mutation_scale_final", "bounds", "chunk", "restarts", "pick")
+_GA_KEYS = ("num_elites", "tournament_size", "crossover", "crossover_rate", "crossover_groups",
+            "mutation", "mutation_rate", "mutation_scale", "bounds")
+_RUN_KEYS = ("generations", "seed", "mutation_scale_final", "chunk", "restarts", "pick")
 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
+    """One CLI run: the object, the fitness, the GA settings (``search``) and the run's."""
+
     preset: str = "long-vertical"
     hand: str = "salisbury"
     size: tuple = (1.0, 1.0, 6.0)
@@ -90,22 +73,53 @@ class RunConfig:
     max_penetration: float = 0.05
     objective: str = "paper"  # the base weights: one of OBJECTIVES
     weights: Mapping[str, float] | None = None  # overrides of single weights, name -> value
-    search: SearchSettings = SearchSettings()
+    # the paper's GA settings; a mutation rate of 1/9 = one gene of the Salisbury hand's nine
+    search: SearchConfig = SearchConfig(mutation_rate=1.0 / 9.0)
+    generations: int = 5000
+    seed: int = 0
+    mutation_scale_final: float = 0.01  # the mutation scale at the last generation
+    chunk: int = 250  # generations per compiled chunk (progress, checkpoints); no effect on results
+    restarts: int = 1  # independent searches (one batched call); the best one is reported
+    # which restart is reported: "fitness" (the engine's best) or "physics" (the best one, in
+    # the engine's ranking, that passes the MuJoCo hold test; needs restarts > 1)
+    pick: str = "fitness"
+
+    def search_table(self) -> dict:
+        """The ``[search]`` table (:data:`SEARCH_KEYS`). ``restarts`` only when > 1 and
+        ``pick`` only when not "fitness", so that a single-search run writes (result.json,
+        run_config.json) what versions without them wrote."""
+        d = {k: getattr(self, k) if k in _RUN_KEYS else
+             getattr(self.search, "population_size" if k == "population" else k)
+             for k in SEARCH_KEYS}
+        if d["restarts"] == 1:
+            del d["restarts"]
+        if d["pick"] == "fitness":
+            del d["pick"]
+        return d
 
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["weights"] = None if self.weights is None else dict(self.weights)
-        d["search"] = self.search.to_dict()
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+             if f.name not in ("search",) + _RUN_KEYS}
+        d.update(size=list(self.size), position=list(self.position), euler=list(self.euler),
+                 weights=None if self.weights is None else dict(self.weights),
+                 search=self.search_table())
         return d
 
     @staticmethod
     def from_dict(d: Mapping) -> RunConfig:
         d = dict(d)
-        d["search"] = SearchSettings(**d.get("search", {}))
+        table = dict(d.pop("search", {}))
+        unknown = set(table) - set(SEARCH_KEYS)
+        if unknown:
+            raise ConfigError(f"unknown search setting {sorted(unknown)[0]!r}")
         for k in ("size", "position", "euler"):
             if k in d:
                 d[k] = tuple(d[k])
-        return RunConfig(**d)
+        ga = {k: table[k] for k in _GA_KEYS if k in table}
+        if "population" in table:
+            ga["population_size"] = table["population"]
+        search = dataclasses.replace(RunConfig.search, **ga)
+        return RunConfig(**d, search=search, **{k: table[k] for k in _RUN_KEYS if k in table})
 
     def rotation(self) -> np.ndarray:
         """Hand-from-object rotation of ``euler`` (extrinsic X, then Y, then Z; degrees)."""
@@ -113,6 +127,7 @@ class RunConfig:
 
 
 def euler_to_matrix(euler_deg) -> np.ndarray:
+    """``[3, 3]`` rotation of XYZ Euler angles (extrinsic X, then Y, then Z; degrees)."""
     rx, ry, rz = np.deg2rad(np.asarray(euler_deg, dtype=np.float64))
     cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
     x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -134,56 +149,33 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-# Base weights by objective; --weights / [weights] override single entries. "paper" is the
-# paper's plain sum (jaxgrasp.fitness.DEFAULT_WEIGHTS); "epsilon" is the Ferrari-Canny Q1.
-OBJECTIVES = ("paper", "paper+epsilon", "epsilon", "physical", "hold", "hold-fc")
+def build(cfg: RunConfig, thick_box: bool | None = None):
+    """``(problem, box, search)`` of a validated config: the
+    :class:`~jaxgrasp.problem.GraspProblem` of its hand, box, objective and weights, the box,
+    and ``problem.search`` with its GA settings (a :class:`~jaxgrasp.search.GraspSearch`).
 
+    ``thick_box``: see :meth:`GraspProblem.search <jaxgrasp.problem.GraspProblem.search>`
+    (default: whether the config's box is thick); pass False to search thinner boxes with the
+    same ``search``.
+    """
+    import jax.numpy as jnp
 
-def objective_weights(objective: str, overrides: Mapping[str, float] | None = None) -> dict:
-    """The full weight dict of an objective with single weights overridden."""
-    from jaxgrasp import fitness
+    from jaxgrasp.fitness import FitnessParams
+    from jaxgrasp.hands import get_hand
+    from jaxgrasp.objects import Box
+    from jaxgrasp.problem import GraspProblem
 
-    base = dict(fitness.DEFAULT_WEIGHTS)
-    if objective == "paper+epsilon":
-        base["epsilon"] = EPSILON_WEIGHT
-    elif objective == "epsilon":
-        base = {"epsilon": 1.0}
-    elif objective == "physical":
-        base = dict(PHYSICAL_WEIGHTS)
-    elif objective == "hold":
-        base = dict(HOLD_WEIGHTS)
-    elif objective == "hold-fc":
-        base = dict(HOLD_FC_WEIGHTS)
-    base.update(dict(overrides or {}))
-    return base
-
-
-# "physical": what held in the MuJoCo hold test. Q1 for a force-closure wrench space, the
-# sphere area for firm fingertip contact (pressed to the penetration limit) and a penalty per
-# contact plane, so that fingertips sit on faces rather than on edges and corners (the paper
-# rewards corners; in physics a corner contact slips off as soon as the fingers squeeze).
-PHYSICAL_WEIGHTS = {"epsilon": 1.0, "sphere_area": 5.0, "contact_planes": -1.0}
-
-# "hold": "physical" plus the two terms that model why its grasps still failed the hold test
-# (docs/physics.md, "Why grasps fail"): the squeeze's predicted object rotation (rad,
-# penalised) and the fingertip contacts' distance from face edges (in, rewarded).
-# (Q1 as "epsilon_fc", 11x as steep below 0, was tried and held less often: 8/14 against
-# 11/14 on the same 1000-generation CPU searches; benchmarks/RESULTS.md.)
-HOLD_WEIGHTS = {"epsilon": 1.0, "sphere_area": 5.0, "contact_planes": -1.0,
-                "face_margin": 1.0, "squeeze_rotation": -2.0}
-
-# "hold-fc": "hold" plus a step of FORCE_CLOSURE_BONUS for a fitness Q1 >= 0.05
-# (fitness.force_closure_bonus): every grasp that failed "hold" in the hold test was not
-# force closure, and 0.5 is about what the other terms of a grasp that is not force closure
-# can gain over one that is (docs/physics.md).  Measured: 11/14 held, the same as "hold", on
-# the same 1000-generation CPU protocol (benchmarks/RESULTS.md): two searches never reached
-# force closure, so "hold" stays the recommended objective (one Q1 evaluation, not two).
-FORCE_CLOSURE_BONUS = 0.5
-HOLD_FC_WEIGHTS = {**HOLD_WEIGHTS, "force_closure_bonus": FORCE_CLOSURE_BONUS}
-
-# Q1 is a small number (a fraction of one unit wrench) next to the paper's terms (inches^2,
-# counts); this weight puts a force-closure grasp's typical Q1 on the scale of the other terms.
-EPSILON_WEIGHT = 20.0
+    box = Box(size=cfg.size, position=cfg.position, rotation=cfg.rotation())
+    try:
+        problem = GraspProblem(
+            get_hand(cfg.hand), box, objective=cfg.objective, weights=cfg.weights,
+            params=FitnessParams(sphere_radius=jnp.float32(cfg.sphere_radius),
+                                 max_penetration=jnp.float32(cfg.max_penetration)))
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e)) from None
+    search = problem.search(cfg.generations, config=cfg.search,
+                            mutation_scale_final=cfg.mutation_scale_final, thick_box=thick_box)
+    return problem, box, search
 
 
 def _number(name, value, *, positive=False, nonneg=False, integer=False, low=None, high=None):
@@ -224,12 +216,11 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
     _choice("objective", cfg.objective, list(OBJECTIVES))
     _choice("hand", cfg.hand, sorted(HANDS))
     s = cfg.search
-    search = SearchSettings(
-        population=_number("population", s.population, integer=True, low=2),
-        generations=_number("generations", s.generations, integer=True, nonneg=True),
-        seed=_number("seed", s.seed, integer=True, nonneg=True, high=2**32 - 1),
+    population = _number("population", s.population_size, integer=True, low=2)
+    search = dataclasses.replace(
+        s, population_size=population,
         num_elites=_number("num_elites", s.num_elites, integer=True, nonneg=True,
-                           high=s.population - 1 if isinstance(s.population, int) else None),
+                           high=population - 1),
         tournament_size=_number("tournament_size", s.tournament_size, integer=True, low=1),
         crossover=_choice("crossover", s.crossover, ["subtree", "uniform"]),
         crossover_rate=_number("crossover_rate", s.crossover_rate, low=0, high=1),
@@ -237,14 +228,16 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
         mutation=_choice("mutation", s.mutation, ["gaussian", "uniform"]),
         mutation_rate=_number("mutation_rate", s.mutation_rate, low=0, high=1),
         mutation_scale=_number("mutation_scale", s.mutation_scale, positive=True),
-        mutation_scale_final=_number("mutation_scale_final", s.mutation_scale_final,
+        bounds=_choice("bounds", s.bounds, ["reflect", "clip"]))
+    run = dict(
+        generations=_number("generations", cfg.generations, integer=True, nonneg=True),
+        seed=_number("seed", cfg.seed, integer=True, nonneg=True, high=2**32 - 1),
+        mutation_scale_final=_number("mutation_scale_final", cfg.mutation_scale_final,
                                      positive=True),
-        bounds=_choice("bounds", s.bounds, ["reflect", "clip"]),
-        chunk=_number("chunk", s.chunk, integer=True, low=1),
-        restarts=_number("restarts", s.restarts, integer=True, low=1),
-        pick=_choice("pick", s.pick, ["fitness", "physics"]),
-    )
-    if search.pick == "physics" and search.restarts == 1:
+        chunk=_number("chunk", cfg.chunk, integer=True, low=1),
+        restarts=_number("restarts", cfg.restarts, integer=True, low=1),
+        pick=_choice("pick", cfg.pick, ["fitness", "physics"]))
+    if run["pick"] == "physics" and run["restarts"] == 1:
         raise ConfigError("pick = physics chooses among restarts: set restarts to 2 or more")
     weights = None
     if cfg.weights is not None:
@@ -269,7 +262,7 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
         position=_triple("position", cfg.position), euler=_triple("euler", cfg.euler),
         sphere_radius=_number("sphere_radius", cfg.sphere_radius, positive=True),
         max_penetration=_number("max_penetration", cfg.max_penetration, nonneg=True),
-        weights=weights, search=search)
+        weights=weights, search=search, **run)
 
 
 _SECTIONS = {"object": {"size", "position", "euler"},
@@ -288,7 +281,7 @@ def load_toml(path) -> dict:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"malformed TOML in {path}: {e}") from None
     out: dict[str, Any] = {}
-    search_fields = {f.name for f in dataclasses.fields(SearchSettings)}
+    search_fields = set(SEARCH_KEYS)
     for key, value in data.items():
         if key in ("preset", "hand", "objective"):
             out[key] = value
@@ -337,8 +330,8 @@ def resolve(preset: str | None = None, toml: Mapping | None = None,
     search.update(flag_search)
     values.update({k: v for k, v in toml.items() if k != "preset"})
     values.update(flags)
-    unknown_search = set(search) - {f.name for f in dataclasses.fields(SearchSettings)}
-    if unknown_search:
-        raise ConfigError(f"unknown search setting {sorted(unknown_search)[0]!r}")
-    values["search"] = SearchSettings(**search)
-    return validate(RunConfig(**values), valid_weights)
+    try:
+        cfg = RunConfig.from_dict(dict(values, search=search))
+    except TypeError as e:  # an unknown top-level setting
+        raise ConfigError(str(e)) from None
+    return validate(cfg, valid_weights)

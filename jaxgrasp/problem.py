@@ -1,62 +1,80 @@
-"""`GraspProblem`: ties a hand and the fitness to the GA engine (immutable, jit/vmap ready).
+"""`GraspProblem`: a hand, an object and the fitness, tied to the GA engine (immutable).
 
 Example::
 
-    from jaxgrasp.problem import GraspProblem
-    from jaxgrasp.objects import Box
-    problem = GraspProblem()                                  # Salisbury hand, paper weights
-    box = Box(size=(2.0, 1.0, 1.0), position=(0.0, 0.0, 3.0))
-    value, feasible = jax.vmap(problem.fitness, in_axes=(0, None))(population, box)
+    import jax
+    import jaxgrasp
 
-``population`` has shape ``[P, F, J]`` (radians, within ``problem.lower/upper``).
+    problem = jaxgrasp.GraspProblem(jaxgrasp.salisbury_hand(),
+                                    jaxgrasp.Box(size=(2.0, 1.0, 1.0), position=(0.0, 0.0, 3.0)))
+    search = problem.search(population_size=400, generations=5000)
+    result = search.run(jax.random.key(0), 5000)
+    report = problem.report(result.best_genome)
+
+``problem.fitness(q, obj)`` takes the object as an argument, for ``vmap`` and
+:func:`~jaxgrasp.evolve.run_batch` over many objects. Genomes ``q`` are ``[F, J]`` joint
+angles, rad, within ``problem.lower/upper``; lengths are inches.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import threading
 import types
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp import fitness as fit
+from jaxgrasp import metrics
+from jaxgrasp.evolve import SearchConfig
 from jaxgrasp.hands import Hand, salisbury_hand
+from jaxgrasp.objectives import objective_weights
 from jaxgrasp.objects import Box
+from jaxgrasp.search import GraspSearch
 
 __all__ = ["GraspProblem"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GraspProblem:
-    """An immutable grasp-search problem: hand + fitness parameters + weights + rules.
+    """An immutable grasp-search problem: hand, object, fitness parameters, weights, rules.
 
     Args:
         hand: the hand (default :func:`~jaxgrasp.hands.salisbury_hand`).
+        obj: the object to grasp (a :class:`~jaxgrasp.objects.Box`), bound for
+            :meth:`search` and :meth:`report`; ``None``: pass one to every call.
+        objective: the base weights: a name of :data:`~jaxgrasp.objectives.OBJECTIVES`
+            (default ``"paper"``, Fernandez & Walker's plain sum) or a ``term -> weight``
+            dict (the full specification).
+        weights: ``term -> weight`` overriding single weights of ``objective`` (as the CLI's
+            ``--weights``; a weight of 0 drops a term). After construction ``weights`` holds
+            the full resolved dict. Unknown names raise ``ValueError`` listing the valid ones.
         params: :class:`~jaxgrasp.fitness.FitnessParams` (default ``FitnessParams()``).
-        weights: ``name -> weight``; ``None`` = :data:`~jaxgrasp.fitness.DEFAULT_WEIGHTS`
-            (the paper's plain sum, angle spread weighted -1).  A given dict is the full
-            specification: built-in terms it omits are dropped (as is a weight of 0).
-            Unknown names raise ``ValueError`` listing the valid names.
         extra_terms: own terms ``name -> fn(ctx: GraspContext) -> scalar``; a name equal to
-            a built-in term replaces it; weight 1 unless ``weights`` names it.
-        rules: feasibility rules to apply (default all of
-            :data:`~jaxgrasp.fitness.RULES`).
+            a built-in term replaces it; weight 1 unless ``objective``/``weights`` name it.
+        rules: feasibility rules to apply (default all of :data:`~jaxgrasp.fitness.RULES`).
         extra_rules: own rules ``name -> fn(ctx) -> bool`` (True = satisfied).
 
     Hashing is by identity (``eq=False``), so a problem can be a static ``jit`` argument.
     """
 
     hand: Hand = dataclasses.field(default_factory=salisbury_hand)
-    params: fit.FitnessParams = dataclasses.field(default_factory=fit.FitnessParams)
+    obj: Box | None = None
+    objective: str | Mapping[str, float] = "paper"
     weights: Mapping[str, float] | None = None
+    params: fit.FitnessParams = dataclasses.field(default_factory=fit.FitnessParams)
     extra_terms: Mapping[str, Callable[[fit.GraspContext], Any]] | None = None
     rules: Sequence[str] | None = None
     extra_rules: Mapping[str, Callable[[fit.GraspContext], Any]] | None = None
 
     def __post_init__(self):
-        weights, terms = fit.resolve_terms(self.weights, self.extra_terms)
+        weights, terms = fit.resolve_terms(objective_weights(self.objective, self.weights),
+                                           self.extra_terms)
         rules = fit.DEFAULT_RULES if self.rules is None else tuple(self.rules)
         unknown = [r for r in rules if r not in fit.RULES]
         if unknown:
@@ -65,13 +83,17 @@ class GraspProblem:
             if not callable(fn):
                 raise TypeError(f"extra rule {name!r} must be callable(ctx) -> bool")
         set_ = lambda k, v: object.__setattr__(self, k, v)
+        if not isinstance(self.objective, str):
+            set_("objective", types.MappingProxyType(dict(self.objective)))
         set_("weights", types.MappingProxyType(weights))
         set_("extra_terms", types.MappingProxyType(dict(self.extra_terms or {})))
         set_("rules", rules)
         set_("extra_rules", types.MappingProxyType(dict(self.extra_rules or {})))
         set_("_terms", types.MappingProxyType(terms))
         set_("_active", types.MappingProxyType({k: v for k, v in weights.items() if v != 0.0}))
-        set_("_report", jax.jit(self._report_impl))
+        set_("_evaluate_jit", jax.jit(functools.partial(self._evaluate, params=self.params)))
+        set_("_lock", threading.Lock())
+        set_("_reports", {})  # compiled report programs, by object shapes and thick promise
 
     @property
     def lower(self) -> jax.Array:
@@ -88,66 +110,195 @@ class GraspProblem:
         """``(F, J)``."""
         return tuple(self.hand.lower.shape)
 
-    def context(self, q: jax.Array, box: Box) -> fit.GraspContext:
-        """The :class:`~jaxgrasp.fitness.GraspContext` of genome ``q [F, J]`` (or ``[F*J]``)."""
-        return fit.make_context(self.hand, q, box, self.params)
+    def _object(self, obj):
+        if obj is None:
+            obj = self.obj
+        if obj is None:
+            raise ValueError("no object: pass one, or bind it (GraspProblem(hand, obj))")
+        return obj
 
-    def fitness(self, q: jax.Array, box: Box):
-        """``(value, feasible)`` of one genome — the function the engine vmaps.
+    def params_for(self, obj=None) -> fit.FitnessParams:
+        """``params`` with the ``thick_box`` promise made where ``obj`` (default the bound
+        object) is concrete and every half extent is at least every sphere radius (then the
+        sphere area computes only the three faces near each fingertip: exact and faster)."""
+        obj = self._object(obj)
+        size = getattr(obj, "size", None)
+        if self.params.thick_box or size is None or isinstance(size, jax.core.Tracer):
+            return self.params
+        radius = np.max(np.asarray(self.params.sphere_radius, np.float64))
+        if np.min(np.asarray(size, np.float64)) / 2.0 >= radius:
+            return self.params._replace(thick_box=True)
+        return self.params
+
+    def context(self, q: jax.Array, obj=None, params=None) -> fit.GraspContext:
+        """The :class:`~jaxgrasp.fitness.GraspContext` of genome ``q [F, J]`` (or ``[F*J]``)
+        and ``obj`` (default the bound object)."""
+        return fit.make_context(self.hand, q, self._object(obj),
+                                self.params if params is None else params)
+
+    def fitness(self, q: jax.Array, obj=None, params=None):
+        """``(value, feasible)`` of one genome: the function the engine vmaps.
 
         Args:
             q: ``[F, J]`` joint angles, rad (a flat ``[F*J]`` vector is accepted).
-            box: the object (a :class:`~jaxgrasp.objects.Box`; vmap over it for many).
+            obj: the object (vmap over it for many); default the bound one, a constant of
+                the trace.
+            params: default ``self.params``.
 
         Returns:
-            ``value``: float32 scalar, the weighted sum of the active terms (computed
-            whether or not the grasp is feasible); ``feasible``: bool scalar.
+            ``value``: float32 scalar, the weighted sum of the terms of non-zero weight
+            (computed whether or not the grasp is feasible); ``feasible``: bool scalar.
         """
-        ctx = self.context(q, box)
+        ctx = self.context(q, obj, params)
         value = fit.weighted_sum(ctx, self._active, self._terms)
         feasible, _ = fit.feasibility(ctx, self.rules, self.extra_rules)
         return value, feasible
 
-    def evaluate(self, q: jax.Array, box: Box) -> dict:
-        """Full report of one genome.
+    def evaluate(self, q: jax.Array, obj=None) -> dict:
+        """Every term and rule of one genome (arrays; traceable inside ``jit``/``vmap``).
 
         Returns a dict with ``'fitness'`` (weighted total), ``'feasible'`` (bool),
         ``'components'`` (raw value of every term, weighted or not), ``'weights'``,
         ``'rules'`` (per-rule bool, True = satisfied) and ``'kinematics'``
-        (:class:`~jaxgrasp.kinematics.Kinematics`).
-
-        Compiled on the first call for each shape of ``q`` (it computes every term, weighted
-        or not: on the 2-core CPU with Python 3.11 about 8 s to compile, then milliseconds a
-        call, against 14 s a call op by op); traceable inside ``jit``/``vmap``; under
-        ``jax.disable_jit()`` it runs op by op.
+        (:class:`~jaxgrasp.kinematics.Kinematics`). Compiled on the first call for each
+        shape of ``q``; under ``jax.disable_jit()`` it runs op by op.
         """
-        report = self._report(q, box)
-        report["weights"] = dict(self.weights)
-        return report
+        out = self._evaluate_jit(q, self._object(obj))
+        out["weights"] = dict(self.weights)
+        return out
 
-    def _report_impl(self, q: jax.Array, box: Box) -> dict:
-        ctx = self.context(q, box)
+    def _evaluate(self, q, obj, params) -> dict:
+        ctx = self.context(q, obj, params)
         components = {name: jnp.asarray(fn(ctx)) for name, fn in self._terms.items()}
         total = jnp.zeros((), dtype=ctx.kin.fingertips.dtype)
         for name, w in self._active.items():
             total = total + w * components[name].astype(total.dtype)
         feasible, reasons = fit.feasibility(ctx, self.rules, self.extra_rules)
+        return {"fitness": total, "feasible": feasible, "components": components,
+                "rules": reasons, "kinematics": ctx.kin}
+
+    def quality(self, q: jax.Array, obj=None, params=None) -> dict:
+        """Literature metrics of one grasp at full accuracy (traceable; arrays).
+
+        ``epsilon``: signed Ferrari-Canny Q1 of the fingertip contacts (object-centre
+        reference, torque scale = the box half-diagonal); ``force_closure``;
+        ``grasp_isotropy``: least singular value of the grasp matrix; ``fingers_touching``:
+        fingertips touching the object; ``all_spheres_touch``.
+        """
+        obj = self._object(obj)
+        ctx = self.context(q, obj, params)
+        points, normals, active, model = metrics.grasp_contacts(ctx)
+        center = obj.position
+        q1 = metrics.epsilon_quality(points, normals, center, model, mask=active)
         return {
-            "fitness": total,
-            "feasible": feasible,
-            "components": components,
-            "rules": reasons,
-            "kinematics": ctx.kin,
+            "epsilon": q1,
+            "force_closure": metrics.force_closure(points, normals, center, model,
+                                                   mask=active, q1=q1),
+            "grasp_isotropy": metrics.grasp_isotropy_term(points, normals, active, center,
+                                                          model),
+            "fingers_touching": jnp.sum(active),
+            "all_spheres_touch": fit.all_spheres_touch(ctx),
         }
 
+    def _report_values(self, q, obj, params):
+        # one program: what the evaluation and the metrics share (kinematics, contacts)
+        # compiles once
+        return self._evaluate(q, obj, params), self.quality(q, obj, params)
+
+    def compile_report(self, obj=None) -> Callable:
+        """The compiled program of :meth:`report` for ``obj``'s shapes (default the bound
+        object), ``f(q, obj) -> (evaluation, quality)``: compiled once per shape and kept
+        (thread-safe, so it can be compiled ahead, in another thread)."""
+        obj = self._object(obj)
+        params = self.params_for(obj)
+        leaves, tree = jax.tree_util.tree_flatten(obj)
+        spec = (tree, tuple((np.shape(x), jnp.result_type(x)) for x in leaves),
+                params.thick_box)
+        with self._lock:
+            if spec not in self._reports:
+                genome = jax.ShapeDtypeStruct(self.genome_shape, jnp.float32)
+                program = jax.jit(functools.partial(self._report_values, params=params))
+                self._reports[spec] = program.lower(genome, obj).compile()
+            return self._reports[spec]
+
+    def report(self, genome, obj=None) -> dict:
+        """The full report of one grasp as plain Python values (JSON-ready), one compiled
+        program (:meth:`compile_report`).
+
+        Returns a dict: ``fitness`` (float), ``feasible`` (bool), ``components`` (raw value
+        of every term), ``weights``, ``rules`` (``name -> bool``, True = satisfied),
+        ``quality`` (:meth:`quality`: ``epsilon``, ``force_closure``, ``grasp_isotropy``,
+        ``fingers_touching``, ``all_spheres_touch``), and ``joint_angles [F][J]`` (rad),
+        ``fingertips [F][3]`` (in) and ``distal_directions [F][3]`` (unit).
+        """
+        obj = self._object(obj)
+        q = jnp.asarray(genome, jnp.float32).reshape(self.genome_shape)
+        ev, quality = self.compile_report(obj)(q, obj)
+        return {
+            "fitness": float(ev["fitness"]),
+            "feasible": bool(ev["feasible"]),
+            "components": {k: float(v) for k, v in ev["components"].items()},
+            "weights": dict(self.weights),
+            "rules": {k: bool(v) for k, v in ev["rules"].items()},
+            "quality": {k: (bool(v) if v.dtype == bool else float(v) if v.ndim == 0 else
+                            np.asarray(v).tolist()) for k, v in quality.items()},
+            "joint_angles": np.asarray(q, float).tolist(),
+            "fingertips": np.asarray(ev["kinematics"].fingertips, float).tolist(),
+            "distal_directions": np.asarray(ev["kinematics"].distal_directions,
+                                            float).tolist(),
+        }
+
+    def search(self, generations: int = 5000, *, config: SearchConfig | None = None,
+               mutation_scale_final: float | None = 0.01, thick_box: bool | None = None,
+               **settings) -> GraspSearch:
+        """The CLI's genetic search of this problem, bound to its object.
+
+        Args:
+            generations: the length of the run: the mutation scale decays exponentially
+                from ``mutation_scale`` at generation 0 to ``mutation_scale_final`` at
+                ``generations`` (optax ``exponential_decay``), so ``search.run`` runs
+                exactly these (:class:`~jaxgrasp.search.GraspSearch`).
+            config: a :class:`~jaxgrasp.evolve.SearchConfig` (default ``SearchConfig()``,
+                the paper's settings and the CLI's defaults); ``settings`` override fields
+                of it (``population_size=400``, ``num_elites=2``, ...).
+            mutation_scale_final: ``None``: a constant ``mutation_scale`` (a schedule given
+                as ``mutation_scale`` is used as it is).
+            thick_box: whether the fitness may assume every object it sees is as thick as
+                the sphere radius (:class:`~jaxgrasp.fitness.FitnessParams`); default
+                :meth:`params_for` the bound object. Pass False to search thinner objects
+                (``search.run(key, n, other)``) with this search.
+        """
+        import optax
+
+        config = dataclasses.replace(config or SearchConfig(), **settings)
+        if not config.maximize:
+            raise ValueError("the grasp fitness is maximised: maximize must be True")
+        scale = config.mutation_scale
+        if mutation_scale_final is not None and not callable(scale):
+            if not isinstance(scale, (int, float)):
+                raise ValueError("mutation_scale_final needs a scalar mutation_scale (or pass "
+                                 "mutation_scale_final=None)")
+            scale = optax.exponential_decay(scale, max(int(generations), 1),
+                                            mutation_scale_final / scale)
+        config = dataclasses.replace(config, mutation_scale=scale)
+        params = self.params if self.obj is None else self.params_for()
+        if thick_box is not None:
+            params = params._replace(thick_box=bool(thick_box))
+        return GraspSearch(self, generations, functools.partial(self.fitness, params=params),
+                           () if self.obj is None else (self.obj,),
+                           **{f.name: getattr(config, f.name)
+                              for f in dataclasses.fields(config)})
+
     def replace(self, **changes) -> GraspProblem:
-        """A copy with some fields changed (``dataclasses.replace``)."""
+        """A copy with some fields changed. A new ``objective`` without ``weights`` drops the
+        overrides; new ``weights`` override the objective's (not the current) weights."""
         current = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        current["weights"] = None if "objective" in changes else current["weights"]
         current.update(changes)
         for k in ("weights", "extra_terms", "extra_rules"):
             if current[k] is not None:
                 current[k] = dict(current[k])
-        if "extra_terms" in changes and "weights" not in changes:
+        if "extra_terms" in changes and "weights" not in changes and current["weights"]:
             valid = set(fit.TERMS) | set(current["extra_terms"] or {})
             current["weights"] = {k: v for k, v in current["weights"].items() if k in valid}
         return GraspProblem(**current)

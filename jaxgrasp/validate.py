@@ -15,11 +15,12 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from jaxgrasp.physics import ValidationConfig, ValidationResult, validate_grasp, validate_many
+if TYPE_CHECKING:  # the physics needs mujoco (the physics extra): imported where it is used
+    from jaxgrasp.physics import ValidationConfig, ValidationResult
 
 __all__ = ["GraspFileError", "load_grasp", "validate_result", "main"]
 
@@ -108,7 +109,9 @@ def validate_result(source: str | Path | dict,
                     config: ValidationConfig | None = None) -> dict[str, Any]:
     """Hold test for one RESULT.json (path or dict): the JSON-ready dict of
     :class:`~jaxgrasp.physics.ValidationResult` plus ``verdict`` (one line) and ``config``.
-    This is what ``jaxgrasp.run --validate`` calls."""
+    This is what ``jaxgrasp.run --validate`` calls. Needs mujoco."""
+    from jaxgrasp.physics import ValidationConfig, validate_grasp
+
     cfg = config or ValidationConfig()
     hand, box, q = load_grasp(source)
     res = validate_grasp(hand, box, q, cfg)
@@ -134,6 +137,12 @@ def _json_safe(x):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        from jaxgrasp.physics import ValidationConfig, validate_grasp, validate_many
+    except ModuleNotFoundError as e:
+        print(f"error: the hold test needs {e.name}: pip install 'jaxgrasp[physics]'",
+              file=sys.stderr)
+        return 2
     p = argparse.ArgumentParser(
         prog="python -m jaxgrasp.validate",
         description="Physics hold test (MuJoCo, DexGraspBench-style) of jaxgrasp results.")

@@ -1,0 +1,230 @@
+"""The grasp search of a :class:`~jaxgrasp.problem.GraspProblem`: the engine bound to the
+problem's object and mutation schedule, runs in chunks, and the best of K restarts.
+
+Example::
+
+    search = problem.search(population_size=400, generations=5000)
+    result = search.run(jax.random.key(0), 5000)              # one search
+    batch = run_restarts(search, jax.random.key(0), 8)        # 8 searches, leaves [8, ...]
+    best = restart_state(batch.state, best_restart(search, batch.state))
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Iterator
+from concurrent.futures import Executor
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp import evolve
+from jaxgrasp.evolve import EvolutionState, GeneticSearch, History, RunResult
+
+__all__ = [
+    "GraspSearch",
+    "best_restart",
+    "init_restarts",
+    "physics_pick",
+    "pick_held",
+    "restart_keys",
+    "restart_ranking",
+    "restart_state",
+    "run_chunks",
+    "run_restarts",
+]
+
+
+class GraspSearch(GeneticSearch):
+    """A :class:`~jaxgrasp.evolve.GeneticSearch` whose mutation schedule spans ``generations``.
+
+    Made by :meth:`GraspProblem.search <jaxgrasp.problem.GraspProblem.search>`. The object is
+    bound (``fitness_args``), so ``run(key)`` needs no argument. The mutation scale anneals
+    over exactly ``generations`` generations, so a run must end there: :meth:`run` from
+    scratch runs all of them (``num_generations`` may be left out), a run continuing
+    ``state`` (chunks, as the CLI runs) may not pass the end; anything else raises.
+    """
+
+    def __init__(self, problem, generations: int, fitness: Callable, fitness_args: tuple,
+                 **config):
+        self.problem = problem
+        self.generations = int(generations)
+        super().__init__(fitness, problem.lower, problem.upper, fitness_args=fitness_args,
+                         **config)
+
+    def check_generations(self, num_generations: int | None = None,
+                          state: EvolutionState | None = None) -> int:
+        """``num_generations`` (``None``: what is left of the schedule after ``state``),
+        checked against the schedule; raises ``ValueError`` on a mismatch."""
+        generation = None if state is None else getattr(state, "generation", None)
+        if state is None:
+            start = 0
+        elif (isinstance(generation, (jax.Array, np.ndarray, int))
+              and not isinstance(generation, jax.core.Tracer)):
+            start = int(np.max(np.asarray(generation)))
+        else:  # shapes only (a program compiled ahead of time) or traced
+            start = None
+        if num_generations is None:
+            if start is None:
+                raise ValueError("num_generations is needed to continue an abstract state")
+            return self.generations - start
+        n = evolve._generations(num_generations)
+        end = n if start is None else start + n
+        if (end != self.generations if state is None else end > self.generations):
+            raise ValueError(
+                f"this search's mutation schedule spans {self.generations} generations "
+                f"(problem.search(generations={self.generations})); a run "
+                + (f"from scratch must run all of them, not {n}" if state is None else
+                   f"continuing generation {start} may run at most "
+                   f"{self.generations - start}, not {n}")
+                + f"; make the search with generations={n} for a run of {n}")
+        return n
+
+    def run(self, key: jax.Array, num_generations: int | None = None, *args,
+            state: EvolutionState | None = None) -> RunResult:
+        """:meth:`GeneticSearch.run`, ``num_generations`` checked against the schedule
+        (default: the rest of it)."""
+        return super().run(key, self.check_generations(num_generations, state), *args,
+                           state=state)
+
+    def compile_run(self, key: jax.Array, num_generations: int | None = None, *args,
+                    state: EvolutionState | None = None) -> Callable:
+        """:meth:`GeneticSearch.compile_run`, ``num_generations`` checked as in :meth:`run`."""
+        return super().compile_run(key, self.check_generations(num_generations, state),
+                                   *args, state=state)
+
+
+# -- restarts: the best of K independent searches --------------------------------------------
+def restart_keys(key: jax.Array, restarts: int) -> jax.Array:
+    """``[restarts]`` PRNG keys, one per independent search.
+
+    The first is ``key`` itself, so the best of K includes the single search of ``key``; the
+    others are ``split(fold_in(key, 2**31 - 1), restarts - 1)``, a stream the engine never
+    draws from ``key`` (it splits it in two and folds generation numbers into the halves).
+    """
+    if restarts == 1:
+        return key[None]
+    others = jax.random.split(jax.random.fold_in(key, 2**31 - 1), restarts - 1)
+    return jnp.concatenate([key[None], others])
+
+
+def init_restarts(search: GeneticSearch, keys: jax.Array) -> EvolutionState:
+    """The batched initial state of the searches of ``keys [K]``: each the state that
+    ``search.run(keys[i], ...)`` starts from (``init(split(keys[i])[0])``)."""
+    init_keys = jax.vmap(lambda k: jax.random.split(k)[0])(keys)
+    return jax.vmap(search.init, in_axes=(0,) + (None,) * len(search.fitness_args))(
+        init_keys, *search.fitness_args)
+
+
+def run_restarts(search: GeneticSearch, key: jax.Array, restarts: int,
+                 num_generations: int | None = None, *,
+                 state: EvolutionState | None = None) -> RunResult:
+    """``restarts`` independent searches of :func:`restart_keys` ``(key, restarts)`` in one
+    :func:`~jaxgrasp.evolve.run_batch` call, on the search's bound problem data.
+
+    ``num_generations`` is checked as :meth:`GraspSearch.run` checks it (it is required for
+    a plain ``GeneticSearch``); ``state`` a batched state to continue. Every leaf of the
+    result has a leading ``[restarts]`` axis; :func:`best_restart` picks the winner.
+    """
+    if isinstance(search, GraspSearch):
+        num_generations = search.check_generations(num_generations, state)
+    elif num_generations is None:
+        raise ValueError("num_generations is needed for a plain GeneticSearch")
+    return evolve.run_batch(search, restart_keys(key, restarts), *search.fitness_args,
+                            num_generations=num_generations, in_axes=None, state=state)
+
+
+def restart_state(state: EvolutionState, i: int) -> EvolutionState:
+    """Restart ``i`` of a batched state (an ordinary single-search state)."""
+    return jax.tree_util.tree_map(lambda x: x[i], state)
+
+
+def restart_ranking(search: GeneticSearch, state) -> list[int]:
+    """The restarts of a batched state, best first, in the engine's ranking
+    (``GeneticSearch.rank``: feasible first, then the better best fitness; NaN as infeasible;
+    ties to the lower index)."""
+    return [int(i) for i in search.rank(state.best_fitness, state.best_feasible)]
+
+
+def best_restart(search: GeneticSearch, state) -> int:
+    """The winning restart of a batched state in the engine's ranking
+    (``GeneticSearch.best_index``)."""
+    return int(search.best_index(state.best_fitness, state.best_feasible))
+
+
+def pick_held(search: GeneticSearch, best_fitness, best_feasible, held) -> int:
+    """The best restart, in the engine's ranking, whose grasp held (``held [K]`` bool); the
+    engine's best when none did."""
+    order = [int(i) for i in search.rank(best_fitness, best_feasible)]
+    return next((i for i in order if held[i]), order[0])
+
+
+def physics_pick(hand, obj, search: GeneticSearch, state,
+                 processes: int | None = None) -> tuple[int, list[bool]]:
+    """``(winner, held)``: the MuJoCo hold test (:func:`jaxgrasp.physics.validate_many`,
+    default settings) of every restart's best grasp, ``held [K]`` bool, and the best restart
+    in the engine's ranking that holds (the engine's best when none does). Needs mujoco."""
+    from jaxgrasp.physics import validate_many
+
+    k = int(state.best_fitness.shape[0])
+    genomes = [search.genome(restart_state(state, i).best_genome) for i in range(k)]
+    results = validate_many([(hand, obj, q) for q in genomes], processes=processes)
+    held = [bool(r.success) for r in results]
+    return pick_held(search, state.best_fitness, state.best_feasible, held), held
+
+
+# -- runs in chunks ----------------------------------------------------------------------------
+def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int = 1,
+               state: EvolutionState | None = None,
+               executor: Executor | None = None
+               ) -> Iterator[tuple[EvolutionState, History | None]]:
+    """Run the whole schedule of ``search`` in chunks of ``chunk`` generations, yielding
+    ``(state, history)`` after each (``history`` of the chunk, ``[n]`` or ``[K, n]``
+    leaves), and ``(state, None)`` first after the initialisation; the results do not
+    depend on ``chunk``. Between two chunks the caller may stop (checkpoints, Ctrl-C) and
+    later continue from a yielded ``state``.
+
+    ``restarts`` K > 1: the searches of :func:`restart_keys` ``(key, K)`` advance together
+    (:func:`run_restarts`). ``state``: a state to continue (batched for K > 1).
+    ``executor``: with one restart, the programs (initialisation, one per chunk length)
+    compile ahead of time in its threads from the first ``next()`` on, side by side (XLA
+    compiles with Python's GIL released); default: each when first needed.
+    """
+    total = search.generations
+    if restarts == 1:
+        key_init = jax.random.split(key)[0]
+
+        def ahead(make):
+            return functools.cache(make) if executor is None else executor.submit(make).result
+
+        if state is None:  # lowered here: its output shapes are the loop's input
+            lowered = search.lower_init(key_init)
+            init, shapes, first = ahead(lowered.compile), lowered.out_info, 0
+        else:
+            init, shapes, first = None, state, int(state.generation)
+        lengths = {min(chunk, total - d) for d in range(first, total, chunk)}
+        programs = {n: ahead(functools.partial(search.compile_run, key, n, state=shapes))
+                    for n in lengths}
+
+        def start():
+            return init()(key_init, *search.fitness_args)
+
+        def advance(state, n):
+            return programs[n]()(key, state)
+    else:
+        def start():
+            return init_restarts(search, restart_keys(key, restarts))
+
+        def advance(state, n):
+            return run_restarts(search, key, restarts, n, state=state)
+
+    if state is None:
+        state = start()
+        yield state, None
+    done = int(np.max(state.generation))
+    while done < total:
+        result = advance(state, min(chunk, total - done))
+        state = jax.block_until_ready(result.state)
+        done = int(np.max(state.generation))
+        yield state, result.history
