@@ -3,7 +3,8 @@
 Precedence, lowest first: built-in defaults < preset < TOML file (``--config``) < command-line
 flags. Every value is validated here, so a bad setting fails with one clear ``ConfigError`` line
 before anything is compiled. Units: inches and degrees (``euler``) at this boundary.
-:func:`build` makes the problem and the search of a config.
+:func:`build` makes the problem and the search of a config, :func:`result_record` the record
+of its run; :func:`use_compilation_cache` sets up JAX's persistent compilation cache.
 
 TOML layout (every key optional; unknown keys are errors)::
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from collections.abc import Mapping
 from typing import Any
@@ -41,8 +43,9 @@ import numpy as np
 from jaxgrasp.evolve import SearchConfig
 from jaxgrasp.objectives import OBJECTIVES
 
-__all__ = ["ConfigError", "PRESETS", "RunConfig", "SEARCH_KEYS", "build", "euler_to_matrix",
-           "load_toml", "resolve", "validate"]
+__all__ = ["ConfigError", "PRESETS", "RunConfig", "SEARCH_KEYS", "build", "default_cache_dir",
+           "euler_to_matrix", "load_toml", "resolve", "result_record", "use_compilation_cache",
+           "validate"]
 
 
 class ConfigError(ValueError):
@@ -176,6 +179,83 @@ def build(cfg: RunConfig, thick_box: bool | None = None):
     search = problem.search(cfg.generations, config=cfg.search,
                             mutation_scale_final=cfg.mutation_scale_final, thick_box=thick_box)
     return problem, box, search
+
+
+def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
+                  restarts=None, held=None) -> dict:
+    """The record of a run (the CLI's result.json): ``problem.report`` of the best grasp in
+    ``state`` (one search) and the run's settings.
+
+    ``restarts``: for ``restarts`` K > 1, the batched state of all K searches (``state`` and
+    ``history`` are then the winner's); adds ``restarts``, ``best_restart`` and the
+    per-restart best fitness, and counts every restart's evaluations. ``held``: the
+    :func:`~jaxgrasp.search.physics_pick` verdicts of ``--pick physics`` (``[K]`` bool).
+    """
+    import jax
+    import numpy as np
+
+    import jaxgrasp
+    from jaxgrasp.search import best_restart, pick_held
+
+    r = problem.report(search.genome(state.best_genome))
+    evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
+    result = {
+        "jaxgrasp_version": jaxgrasp.__version__, "jax_version": jax.__version__,
+        "device": str(jax.devices()[0].device_kind), "preset": cfg.preset, "hand": cfg.hand,
+        **{k: r[k] for k in ("joint_angles", "fingertips", "distal_directions")},
+        "fingertip_radius": float(problem.hand.fingertip_radius),
+        "sphere_radius": cfg.sphere_radius, "max_penetration": cfg.max_penetration,
+        "object": {"type": "box", "size": list(cfg.size), "position": list(cfg.position),
+                   "euler_deg": list(cfg.euler),
+                   "rotation": np.asarray(cfg.rotation(), float).tolist()},
+        **{k: r[k] for k in ("fitness", "components", "weights")},
+        "feasible": r["feasible"] and bool(state.best_feasible),
+        "rules": r["rules"], "quality": r["quality"],
+        "population": cfg.search.population_size, "generations": int(state.generation),
+        "seed": cfg.seed, "search": cfg.search_table(), "objective": cfg.objective,
+        "evaluations": evaluations, "wall_time_s": wall,
+        "evaluations_per_s": evaluations / wall if wall > 0 else None,
+        "history_final": {k: (v[-1] if v else None) for k, v in history.items()},
+    }
+    if restarts is not None:
+        fit = np.asarray(restarts.best_fitness, float)
+        result.update(
+            restarts=int(fit.shape[0]), best_restart=best_restart(search, restarts),
+            restart_best_fitness=[float(v) if np.isfinite(v) else None for v in fit],
+            restart_best_feasible=np.asarray(restarts.best_feasible, bool).tolist())
+    if held is not None:
+        result.update(pick="physics", best_restart=pick_held(search, restarts.best_fitness,
+                                                             restarts.best_feasible, held),
+                      restart_physics_success=list(held))
+    return result
+
+
+def default_cache_dir() -> str:
+    """``$JAXGRASP_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxgrasp/xla`` (``~/.cache/...``)."""
+    if os.environ.get("JAXGRASP_CACHE_DIR"):
+        return os.environ["JAXGRASP_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jaxgrasp", "xla")
+
+
+def use_compilation_cache(directory: str | None) -> str | None:
+    """Point JAX's persistent compilation cache at ``directory`` (``None``: leave it off) unless
+    one is configured already (``JAX_COMPILATION_CACHE_DIR``); returns the directory in use.
+
+    JAX keys each entry by the program, the compiler options and the jax/XLA versions, and
+    caches only programs that took at least a second to compile; nothing is deleted (JAX's
+    size cap needs the ``filelock`` package). A directory that cannot be made leaves it off."""
+    import jax
+
+    current = jax.config.jax_compilation_cache_dir
+    if current or directory is None:
+        return current or None
+    try:
+        os.makedirs(directory, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", directory)
+    return directory
 
 
 def _number(name, value, *, positive=False, nonneg=False, integer=False, low=None, high=None):

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
-import csv
 import json
 import os
 import signal
@@ -22,7 +21,8 @@ import sys
 import threading
 import time
 
-from jaxgrasp.config import PRESETS, ConfigError, RunConfig, build, load_toml, resolve
+from jaxgrasp import config
+from jaxgrasp.config import PRESETS, ConfigError, RunConfig
 from jaxgrasp.objectives import OBJECTIVES
 
 INTERRUPT_DIR = "jaxgrasp-interrupted"
@@ -37,8 +37,7 @@ def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m jaxgrasp.run",
                 description="Evolve a grasp of a box for a multi-fingered hand (inches, degrees).")
     add = p.add_argument
-    add("--preset", help=f"one of: {', '.join(PRESETS)} (default long-vertical, the paper's "
-        "Example 1)")
+    add("--preset", help=f"{', '.join(PRESETS)} (default long-vertical, the paper's Example 1)")
     add("--config", metavar="FILE", help="TOML settings file; flags override it")
     add("--hand", help="hand name (default salisbury)")
     add("--size", nargs=3, type=float, metavar=("LX", "LY", "LZ"), help="box side lengths, in")
@@ -57,23 +56,20 @@ def parser() -> argparse.ArgumentParser:
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     add("--sphere-radius", type=float, help="virtual-sphere radius, in (default 0.375)")
-    add("--max-penetration", type=float,
-        help="largest fingertip penetration into the object, in (default 0.05)")
+    add("--max-penetration", type=float, help="largest fingertip penetration, in (default 0.05)")
     add("--chunk", type=int, help="generations per progress/checkpoint step (250)")
     add("--out", metavar="DIR", help="write result.json, history.csv, grasp.png, "
         "convergence.png and checkpoint.npz here")
     add("--resume", metavar="DIR", help="continue the interrupted run saved in DIR")
-    add("--validate", action="store_true",
-        help="also test the best grasp in MuJoCo physics (needs mujoco)")
+    add("--validate", action="store_true", help="also hold-test the grasp in MuJoCo (needs mujoco)")
     add("--no-plots", action="store_true", help="skip the PNG pictures")
     bar = p.add_mutually_exclusive_group()
     bar.add_argument("--progress", action="store_true", default=None,
                      help="show a progress bar (default: when stderr is a terminal)")
     bar.add_argument("--no-progress", dest="progress", action="store_false")
     add("--compile-threads", type=int, metavar="N", default=3 if (os.cpu_count() or 1) > 2 else 2,
-        help="threads that compile the programs ahead, side by side (default 3: the report and "
-        "the search's initialisation and loop at once; 2 on a machine of 2 cores or fewer; 0: "
-        "each when first needed)")
+        help="threads that compile the programs ahead, side by side (default 3, 2 on a machine "
+        "of 2 cores or fewer; 0: each when first needed)")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache-dir", metavar="DIR",
                        help="persistent XLA compilation cache (default $JAXGRASP_CACHE_DIR, else "
@@ -83,38 +79,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def default_cache_dir() -> str:
-    """``$JAXGRASP_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxgrasp/xla`` (``~/.cache/...``)."""
-    if os.environ.get("JAXGRASP_CACHE_DIR"):
-        return os.environ["JAXGRASP_CACHE_DIR"]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jaxgrasp", "xla")
-
-
-def use_compilation_cache(directory: str | None) -> str | None:
-    """Point JAX's persistent compilation cache at ``directory`` (``None``: leave it off) unless
-    one is configured already (``JAX_COMPILATION_CACHE_DIR``); returns the directory in use.
-
-    JAX keys each entry by the program, the compiler options and the jax/XLA versions, and
-    caches only programs that took at least a second to compile; nothing is deleted (JAX's
-    size cap needs the ``filelock`` package). A directory that cannot be made leaves it off."""
-    import jax
-
-    current = jax.config.jax_compilation_cache_dir
-    if current or directory is None:
-        return current or None
-    try:
-        os.makedirs(directory, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", directory)
-    return directory
-
-
 def config_from_args(args) -> RunConfig:
     from jaxgrasp import fitness
 
-    toml = load_toml(args.config) if args.config else {}
+    toml = config.load_toml(args.config) if args.config else {}
     weights = dict(toml.pop("weights", None) or {})
     for item in args.weights or ():
         name, sep, value = item.partition("=")
@@ -132,11 +100,11 @@ def config_from_args(args) -> RunConfig:
                  search=dict(population=args.population, generations=args.generations,
                              seed=args.seed, chunk=args.chunk, restarts=args.restarts,
                              pick=args.pick))
-    return resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
+    return config.resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
 
 
 def _atomic_write(path: str, text: str):
-    with open(path + ".tmp", "w") as f:
+    with open(path + ".tmp", "w", newline="") as f:
         f.write(text)
     os.replace(path + ".tmp", path)
 
@@ -180,9 +148,8 @@ def load_checkpoint(directory: str):
 
 
 class _StopOnInterrupt:
-    """The first Ctrl-C (SIGINT) asks the search loop to stop after the chunk in progress (a
-    KeyboardInterrupt raised at an arbitrary point could leave a lock of the runtime held);
-    a second one interrupts at once. Outside the main thread it does nothing."""
+    """The first Ctrl-C (SIGINT) stops the search loop after the chunk in progress (an
+    interrupt at any point could leave a runtime lock held); a second one stops at once."""
 
     def __init__(self):
         self.requested = False
@@ -207,10 +174,10 @@ class _StopOnInterrupt:
 
 def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=False,
                 checkpoint_dir=None, wall_before=0.0, executor=None):
-    """Run the search in chunks (:func:`jaxgrasp.search.run_chunks`), with a progress bar,
-    checkpoints and Ctrl-C. The history holds per generation a value, or for ``restarts``
-    K > 1 a row of K values. Returns ``(state, history dict, wall seconds, interrupted)``;
-    ``state`` is None if a second Ctrl-C interrupted the initialisation."""
+    """Run the search in chunks (:func:`jaxgrasp.search.run_chunks`) with a progress bar,
+    checkpoints and Ctrl-C; the history holds a value per generation (``restarts`` K > 1: a
+    row of K). Returns ``(state, history dict, wall seconds, interrupted)``; ``state`` is
+    None if a second Ctrl-C interrupted the initialisation."""
     import jax
     import numpy as np
 
@@ -229,14 +196,13 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
                     save_checkpoint(checkpoint_dir, cfg, state, history,
                                     wall_before + time.perf_counter() - t0)
                 if progress:
-                    best = state.best_fitness[() if cfg.restarts == 1 else
-                                              best_restart(search, state)]
-                    done, bar = int(np.max(state.generation)), 30
-                    filled = int(bar * done / max(cfg.generations, 1))
-                    sys.stderr.write(f"\r[{'#' * filled}{'.' * (bar - filled)}] {done}/"
-                                     f"{cfg.generations} generations  best {float(best):.4f}  "
-                                     f"{time.perf_counter() - t0:.1f} s")
-                    sys.stderr.flush()
+                    best = float(state.best_fitness[() if cfg.restarts == 1 else
+                                                    best_restart(search, state)])
+                    done = int(np.max(state.generation))
+                    bar = "#" * (30 * done // max(cfg.generations, 1))
+                    print(f"\r[{bar:.<30}] {done}/{cfg.generations} generations  best {best:.4f}"
+                          f"  {time.perf_counter() - t0:.1f} s", end="", file=sys.stderr,
+                          flush=True)
             if stop.requested:  # a first Ctrl-C before the first chunk: generation 0 saved
                 break
     except KeyboardInterrupt:
@@ -246,48 +212,6 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
     if progress:
         sys.stderr.write("\n")
     return state, history, wall_before + time.perf_counter() - t0, interrupted or stop.requested
-
-
-def result_dict(cfg: RunConfig, problem, search, state, history, wall: float,
-                restarts=None) -> dict:
-    """The result.json dict of the best grasp in ``state`` (one search): ``problem.report``
-    of it and the run's settings. ``restarts``: for ``restarts`` K > 1, the batched state of
-    all K searches (``state`` and ``history`` are then the winner's); adds ``restarts``,
-    ``best_restart`` and the per-restart best fitness, and counts every restart's
-    evaluations."""
-    import jax
-    import numpy as np
-
-    import jaxgrasp
-    from jaxgrasp.search import best_restart
-
-    r = problem.report(search.genome(state.best_genome))
-    evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
-    result = {
-        "jaxgrasp_version": jaxgrasp.__version__, "jax_version": jax.__version__,
-        "device": str(jax.devices()[0].device_kind), "preset": cfg.preset, "hand": cfg.hand,
-        **{k: r[k] for k in ("joint_angles", "fingertips", "distal_directions")},
-        "fingertip_radius": float(problem.hand.fingertip_radius),
-        "sphere_radius": cfg.sphere_radius, "max_penetration": cfg.max_penetration,
-        "object": {"type": "box", "size": list(cfg.size), "position": list(cfg.position),
-                   "euler_deg": list(cfg.euler),
-                   "rotation": np.asarray(cfg.rotation(), float).tolist()},
-        **{k: r[k] for k in ("fitness", "components", "weights")},
-        "feasible": r["feasible"] and bool(state.best_feasible),
-        "rules": r["rules"], "quality": r["quality"],
-        "population": cfg.search.population_size, "generations": int(state.generation),
-        "seed": cfg.seed, "search": cfg.search_table(), "objective": cfg.objective,
-        "evaluations": evaluations, "wall_time_s": wall,
-        "evaluations_per_s": evaluations / wall if wall > 0 else None,
-        "history_final": {k: (v[-1] if v else None) for k, v in history.items()},
-    }
-    if restarts is not None:
-        fit = np.asarray(restarts.best_fitness, float)
-        result.update(
-            restarts=int(fit.shape[0]), best_restart=best_restart(search, restarts),
-            restart_best_fitness=[float(v) if np.isfinite(v) else None for v in fit],
-            restart_best_feasible=np.asarray(restarts.best_feasible, bool).tolist())
-    return result
 
 
 def summary(result: dict) -> str:
@@ -334,14 +258,11 @@ def write_outputs(directory: str, result: dict, history: dict, problem, q, plots
     """result.json, history.csv and (``plots``) grasp.png and convergence.png of genome ``q``."""
     os.makedirs(directory, exist_ok=True)
     _atomic_write(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
-    tmp = os.path.join(directory, "history.csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["generation", "best", "mean", "feasible_fraction"])
-        for i, row in enumerate(zip(history["best"], history["mean"],
-                                    history["feasible_fraction"])):
-            w.writerow([i + 1, *(f"{v:.7g}" for v in row)])
-    os.replace(tmp, os.path.join(directory, "history.csv"))
+    rows = zip(history["best"], history["mean"], history["feasible_fraction"])
+    lines = ["generation,best,mean,feasible_fraction"] + [
+        f"{i},{','.join(f'{v:.7g}' for v in row)}" for i, row in enumerate(rows, 1)]
+    _atomic_write(os.path.join(directory, "history.csv"),  # the csv module's line ends
+                  "".join(line + "\r\n" for line in lines))
     if plots:
         from jaxgrasp import viz
 
@@ -353,73 +274,68 @@ def write_outputs(directory: str, result: dict, history: dict, problem, q, plots
         viz.plot_convergence(history, path=os.path.join(directory, "convergence.png"))
 
 
-def _error(message: str) -> int:
-    print(f"jaxgrasp.run: error: {message}", file=sys.stderr)
-    return 2
-
-
 def main(argv=None) -> int:
     try:
-        args = parser().parse_args(argv)
-        if args.resume:
-            cfg, state, history, wall = load_checkpoint(args.resume)
-            out = args.out or args.resume
-        else:
-            cfg, state, history, wall = config_from_args(args), None, None, 0.0
-            out = args.out
-        if args.compile_threads < 0:
-            raise ConfigError(f"compile-threads must be >= 0, got {args.compile_threads}")
-        use_compilation_cache(None if args.no_cache else args.cache_dir or default_cache_dir())
-        problem, box, search = build(cfg)
+        return _main(parser().parse_args(argv))
     except ConfigError as e:
-        return _error(str(e))
-    progress = sys.stderr.isatty() if args.progress is None else args.progress
-    threads = args.compile_threads
+        print(f"jaxgrasp.run: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _main(args) -> int:
+    if args.resume:
+        cfg, state, history, wall = load_checkpoint(args.resume)
+    else:
+        cfg, state, history, wall = config_from_args(args), None, None, 0.0
+    out = args.out or args.resume
+    if args.compile_threads < 0:
+        raise ConfigError(f"compile-threads must be >= 0, got {args.compile_threads}")
+    config.use_compilation_cache(None if args.no_cache else
+                                 args.cache_dir or config.default_cache_dir())
+    problem, box, search = config.build(cfg)
     # The programs compile side by side, the longest (the report's) first: it then compiles
     # beside the search's programs and their run
-    with (concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="jaxgrasp-jit")
-          if threads else contextlib.nullcontext()) as pool:
+    with (concurrent.futures.ThreadPoolExecutor(args.compile_threads, "jaxgrasp-jit")
+          if args.compile_threads else contextlib.nullcontext()) as pool:
         if pool is not None:
             pool.submit(problem.compile_report)
         state, history, wall, interrupted = search_loop(
-            cfg, search, state=state, history=history, progress=progress,
-            checkpoint_dir=out, wall_before=wall, executor=pool)
-        if interrupted:
-            if state is None:
-                print("jaxgrasp.run: interrupted during the initialisation; nothing to save",
-                      file=sys.stderr)
-                return 130
-            where = out or INTERRUPT_DIR
-            save_checkpoint(where, cfg, state, history, wall)
-            print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
-                  f"checkpoint in {where}/. Resume with: python -m jaxgrasp.run --resume {where}",
+            cfg, search, state=state, history=history, checkpoint_dir=out, wall_before=wall,
+            progress=sys.stderr.isatty() if args.progress is None else args.progress,
+            executor=pool)
+        if interrupted and state is None:
+            print("jaxgrasp.run: interrupted during the initialisation; nothing to save",
                   file=sys.stderr)
+            return 130
+        if interrupted:
+            save_checkpoint(out or INTERRUPT_DIR, cfg, state, history, wall)
+            print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
+                  f"checkpoint in {out or INTERRUPT_DIR}/. Resume with: python -m jaxgrasp.run "
+                  f"--resume {out or INTERRUPT_DIR}", file=sys.stderr)
             return 130
         import numpy as np
 
         from jaxgrasp.search import best_restart, physics_pick, restart_state
+        from jaxgrasp.validate import validate_result
 
         restarts, held = None, None
-        if cfg.restarts > 1:  # report, plot and write the winning restart
-            restarts, w = state, best_restart(search, state)
-            try:
+        try:  # the hold test needs mujoco
+            if cfg.restarts > 1:  # report, plot and write the winning restart
+                restarts, w = state, best_restart(search, state)
                 if cfg.pick == "physics":
                     w, held = physics_pick(problem.hand, box, search, state)
-            except ModuleNotFoundError as e:
-                return _error(f"--pick physics needs {e.name}: pip install 'jaxgrasp[physics]'")
-            state = restart_state(state, w)
-            history = {k: np.asarray(v, float).reshape(-1, cfg.restarts)[:, w].tolist()
-                       for k, v in history.items()}
-        result = result_dict(cfg, problem, search, state, history, wall, restarts=restarts)
-        if held is not None:
-            result.update(pick="physics", best_restart=w, restart_physics_success=held)
-        if args.validate:
-            from jaxgrasp.validate import validate_result
-
-            try:
+                state = restart_state(state, w)
+                history = {k: np.asarray(v, float).reshape(-1, cfg.restarts)[:, w].tolist()
+                           for k, v in history.items()}
+            result = config.result_record(cfg, problem, search, state, history, wall,
+                                          restarts=restarts, held=held)
+            if args.validate:
                 result["validation"] = validate_result(result)
-            except ModuleNotFoundError as e:
-                return _error(f"--validate needs {e.name}: pip install 'jaxgrasp[physics]'")
+        except ModuleNotFoundError as e:
+            if e.name != "mujoco":
+                raise
+            raise ConfigError("the MuJoCo hold test (--pick physics, --validate) needs mujoco: "
+                              "pip install 'jaxgrasp[physics]'") from None
         print(summary(result))
         if out:
             write_outputs(out, result, history, problem, search.genome(state.best_genome),

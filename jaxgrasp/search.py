@@ -71,15 +71,17 @@ class GraspSearch(GeneticSearch):
             return self.generations - start
         n = evolve._generations(num_generations)
         end = n if start is None else start + n
-        if (end != self.generations if state is None else end > self.generations):
-            raise ValueError(
-                f"this search's mutation schedule spans {self.generations} generations "
-                f"(problem.search(generations={self.generations})); a run "
-                + (f"from scratch must run all of them, not {n}" if state is None else
-                   f"continuing generation {start} may run at most "
-                   f"{self.generations - start}, not {n}")
-                + f"; make the search with generations={n} for a run of {n}")
-        return n
+        if state is None and end != self.generations:
+            why = f"a run from scratch must run all of them, not {n}"
+        elif state is not None and end > self.generations:
+            why = (f"a run continuing generation {start} may run at most "
+                   f"{self.generations - start}, not {n}" if start is not None else
+                   f"a run may not pass its end ({n} generations)")
+        else:
+            return n
+        raise ValueError(f"this search's mutation schedule spans {self.generations} generations "
+                         f"(problem.search(generations={self.generations})): {why}; make the "
+                         f"search with generations={n} for a run of {n}")
 
     def run(self, key: jax.Array, num_generations: int | None = None, *args,
             state: EvolutionState | None = None) -> RunResult:

@@ -1,4 +1,5 @@
-"""GraspProblem: immutability, weights, extra terms, engine-facing fitness under jit/vmap."""
+"""GraspProblem: immutability, objective and weights, extra terms, the bound object, the
+engine-facing fitness under jit/vmap."""
 
 import dataclasses
 
@@ -10,6 +11,7 @@ import pytest
 from jaxgrasp import fitness as fit
 from jaxgrasp.config import euler_to_matrix
 from jaxgrasp.hands import salisbury_hand
+from jaxgrasp.objectives import OBJECTIVES
 from jaxgrasp.objects import Box, stack_boxes
 from jaxgrasp.problem import GraspProblem
 
@@ -38,14 +40,35 @@ def test_defaults_and_bounds():
 
 
 def test_immutable_and_hashable():
-    p = GraspProblem(weights={"sphere_area": 1.0})
+    p = GraspProblem(objective={"sphere_area": 1.0})
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.weights = {}
     with pytest.raises(TypeError):
         p.weights["sphere_area"] = 3.0
     hash(p)  # identity hash: usable as a static jit argument
-    q = p.replace(weights={"triangle_area": 2.0})
+    q = p.replace(objective={"triangle_area": 2.0})
     assert dict(q.weights) == {"triangle_area": 2.0} and dict(p.weights) == {"sphere_area": 1.0}
+
+
+def test_objective_gives_the_base_weights_and_weights_override_single_ones():
+    """As the CLI's --objective and --weights: a preset (or a full dict) as the base, single
+    weights replaced on top; a weight of 0 leaves the term out of the fitness."""
+    assert dict(GraspProblem(objective="hold").weights) == dict(OBJECTIVES["hold"])
+    p = GraspProblem(objective="paper", weights={"raccoon_angle": 3.0, "epsilon": 20.0,
+                                                 "contact_planes": 0.0})
+    assert dict(p.weights) == {**fit.DEFAULT_WEIGHTS, "raccoon_angle": 3.0, "epsilon": 20.0,
+                               "contact_planes": 0.0}
+    assert "contact_planes" not in p._active
+    assert dict(GraspProblem(objective="paper+epsilon").weights) == dict(
+        GraspProblem(weights={"epsilon": 20.0}).weights)
+    # replace: the overrides stay on the same objective, a new objective drops them
+    assert dict(p.replace(rules=()).weights) == dict(p.weights)
+    assert dict(p.replace(objective="epsilon").weights) == {"epsilon": 1.0}
+    assert dict(p.replace(weights={"sphere_area": 2.0}).weights) == {
+        **fit.DEFAULT_WEIGHTS, "sphere_area": 2.0}
+    assert "hold-fc" not in OBJECTIVES
+    with pytest.raises(ValueError, match="unknown objective 'hold-fc'; objectives: paper"):
+        GraspProblem(objective="hold-fc")
 
 
 def test_validation_errors():
@@ -76,7 +99,7 @@ def test_fitness_is_weighted_sum_of_components():
 
 def test_plain_jit_vmap_agree():
     # a small problem keeps the eager (op-by-op) call cheap
-    p = GraspProblem(weights={"triangle_area": 1.0, "angle_spread": -1.0},
+    p = GraspProblem(objective={"triangle_area": 1.0, "angle_spread": -1.0},
                      rules=("finger_order", "thumb_opposition"))
     q = POP[3]
     v_plain, f_plain = p.fitness(q, BOX)
@@ -91,18 +114,18 @@ def test_plain_jit_vmap_agree():
     np.testing.assert_allclose(v1, v[3], rtol=1e-5, atol=1e-6)
     assert bool(f1) == bool(f[3])
     # the no-rule problem is always feasible
-    _, feasible = GraspProblem(weights={"triangle_area": 1.0}, rules=()).fitness(q, BOX)
+    _, feasible = GraspProblem(objective={"triangle_area": 1.0}, rules=()).fitness(q, BOX)
     assert bool(feasible)
 
 
 def test_evaluate_is_compiled_once_and_equals_op_by_op():
     # a small problem keeps the op-by-op call cheap
-    p = GraspProblem(weights={"triangle_area": 1.0, "angle_spread": -1.0},
+    p = GraspProblem(objective={"triangle_area": 1.0, "angle_spread": -1.0},
                      extra_terms={"tip_z": lambda ctx: jnp.mean(ctx.kin.fingertips[:, 2])},
                      rules=("finger_order", "thumb_opposition"))
     a = p.evaluate(POP[3], BOX)
     b = p.evaluate(POP[4], Box((1.0, 1.0, 1.0), (0.5, 0.0, 3.0)))  # same shapes: no recompile
-    assert p._report._cache_size() == 1
+    assert p._evaluate_jit._cache_size() == 1
     geometric = ("triangle_area", "angle_spread", "tip_z", "sphere_area", "contact_planes",
                  "raccoon_angle", "face_margin")
     # op by op: the fitness, the rules and the geometric terms (the solver-based metrics of
@@ -141,7 +164,7 @@ def test_drop_replace_and_add_terms():
 
     # sphere_area etc. absent (dropped), contact_planes weight 0 (dropped), own term "reach"
     # (weight 1 by default) and the built-in triangle_area replaced by a constant
-    p = GraspProblem(weights={"triangle_area": 0.5, "contact_planes": 0.0},
+    p = GraspProblem(objective={"triangle_area": 0.5, "contact_planes": 0.0},
                      extra_terms={"reach": reach, "triangle_area": lambda c: 1.0})
     v, _ = jax.jit(jax.vmap(p.fitness, in_axes=(0, None)))(POP, BOX)
     tips = out["kinematics"].fingertips
@@ -164,7 +187,7 @@ def test_rule_selection_and_extra_rules():
 
 def test_per_finger_sphere_radius():
     params = fit.FitnessParams(sphere_radius=jnp.array([0.5, 0.5, 0.0]))
-    p = GraspProblem(params=params, weights={"sphere_area": 1.0})
+    p = GraspProblem(params=params, objective={"sphere_area": 1.0})
     v, _ = jax.jit(p.fitness)(jnp.zeros((3, 3)), BOX)
     tips = jnp.array([[-1.0, 0.75, 3.414], [-1.0, -0.75, 3.414]])  # fingers 1, 2 at q = 0
     expect = jax.jit(fit.sphere_area)(BOX, tips, 0.5).sum()
@@ -207,3 +230,19 @@ def test_compiled_fitness_matches_components_and_plain():
         v, f = pb.fitness(q[b, 11 * b], box)
         np.testing.assert_allclose(v, value[b, 11 * b], rtol=1e-5, atol=1e-5)
         assert bool(f) == bool(feasible[b, 11 * b])
+
+
+def test_the_bound_object():
+    """``GraspProblem(hand, obj)``: calls without an object use the bound one; the search and
+    the report make the thick-box promise where the bound object is thick."""
+    p = GraspProblem(salisbury_hand(), BOX, objective={"triangle_area": 1.0},
+                     rules=("finger_order",))
+    q = POP[5]
+    np.testing.assert_allclose(jax.jit(lambda q: p.fitness(q)[0])(q), p.fitness(q, BOX)[0],
+                               rtol=1e-6)
+    assert not p.params.thick_box and p.params_for().thick_box  # half extents >= 0.375 in
+    assert not p.params_for(Box((0.5, 1.0, 1.0))).thick_box
+    assert not GraspProblem(params=fit.FitnessParams(sphere_radius=0.6)).replace(
+        obj=BOX).params_for().thick_box
+    with pytest.raises(ValueError, match="no object"):
+        GraspProblem().fitness(q)

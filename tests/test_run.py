@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from jaxgrasp import run as cli
+from jaxgrasp.config import build, default_cache_dir, use_compilation_cache
 from jaxgrasp.evolve import GeneticSearch
+from jaxgrasp.search import restart_keys, restart_ranking, restart_state
 
 SMALL = ["--population", "40", "--generations", "40", "--chunk", "20", "--no-progress"]
 
@@ -71,11 +73,33 @@ def test_outputs_are_complete(small_run):
 
 
 def test_summary_is_printed(small_run_and_stdout):
+    """The summary lists the terms that carry weight (the paper's five), not the others."""
     out = small_run_and_stdout[1]
     assert "fitness" in out and "feasible" in out and "evaluations" in out
+    assert "quality: Q1" in out and "force closure" in out and "fingertips touching" in out
     for term in ("sphere_area", "triangle_area", "angle_spread", "contact_planes",
                  "raccoon_angle"):
         assert term in out
+    for term in ("epsilon ", "grasp_isotropy", "face_margin", "squeeze_rotation"):
+        assert term not in out
+
+
+def test_the_library_search_is_the_clis(small_run):
+    """GraspProblem(hand, box).search(...).run(key(seed)) and problem.report give the CLI's
+    grasp, fitness, components and quality at the same settings."""
+    import jax
+
+    import jaxgrasp
+
+    problem = jaxgrasp.GraspProblem(
+        jaxgrasp.salisbury_hand(), jaxgrasp.Box(size=(1.0, 1.0, 6.0), position=(0.0, 0.0, 3.75)))
+    result = problem.search(population_size=40, generations=40).run(jax.random.key(0), 40)
+    report = problem.report(result.best_genome)
+    r = result_of(small_run)
+    for key in ("joint_angles", "fingertips", "distal_directions", "fitness", "components",
+                "weights", "rules", "quality"):
+        assert report[key] == r[key], key
+    assert int(result.state.evaluations) == r["evaluations"]
 
 
 def test_same_seed_same_angles_and_chunking_does_not_matter(tmp_path, small_run):
@@ -111,7 +135,7 @@ seed = 3
     # other tests here check that it does): no search, nothing compiled
     cfg = cli.config_from_args(cli.parser().parse_args(
         ["--config", str(toml), "--size", "1.2", "1", "1", "--weights", "raccoon_angle=2"]))
-    problem, box, search = cli.build(cfg)
+    problem, box, search = build(cfg)
     assert cfg.preset == "small"
     assert list(cfg.size) == [1.2, 1.0, 1.0]  # the flag beats the file
     assert list(cfg.position) == [0.0, 0.0, 2.75]  # from the preset
@@ -119,8 +143,9 @@ seed = 3
                                [np.cos(np.pi / 6), -np.sin(np.pi / 6)], atol=1e-12)
     np.testing.assert_allclose(box.rotation, cfg.rotation(), atol=1e-7)
     assert cfg.sphere_radius == 0.6 and float(problem.params.sphere_radius) == np.float32(0.6)
-    assert cfg.search.population == 30 and search.config.population_size == 30
-    assert cfg.search.seed == 3 and cfg.search.generations == 10
+    assert cfg.search.population_size == 30 and search.config.population_size == 30
+    assert cfg.seed == 3 and cfg.generations == 10 and search.generations == 10
+    assert problem.obj is box
     w = dict(problem.weights)
     assert w["triangle_area"] == 0.5 and w["raccoon_angle"] == 2.0 and w["sphere_area"] == 1.0
 
@@ -145,6 +170,8 @@ seed = 3
     (["--restarts", "two"], "argument --restarts: invalid int value: 'two'"),
     (["--pick", "physics"], "pick = physics chooses among restarts: set restarts to 2 or more"),
     (["--restarts", "2", "--pick", "best"], "pick must be one of fitness, physics; got 'best'"),
+    (["--objective", "hold-fc"], "objective must be one of paper, paper+epsilon, epsilon, "
+                                 "physical, hold; got 'hold-fc'"),
 ])
 def test_bad_input_is_one_clear_line(args, message, capsys):
     code, out, err = run_cli(args, capsys)
@@ -217,14 +244,17 @@ def test_interrupt_during_the_initialisation(tmp_path, monkeypatch, capsys):
     _, state, history, _ = cli.load_checkpoint(str(out))  # resumable like any other
     assert int(state.generation) == 0 and bool(state.feasible.all()) and history["best"] == []
 
-    original = cli.search_programs
+    original = GeneticSearch.lower_init
 
-    def interrupted(*args, **kwargs):
-        def init():
+    class Interrupted:  # the initialisation's program: its compilation is interrupted
+        def __init__(self, lowered):
+            self.out_info = lowered.out_info
+
+        def compile(self):
             raise KeyboardInterrupt
-        return init, original(*args, **kwargs)[1]
 
-    monkeypatch.setattr(cli, "search_programs", interrupted)
+    monkeypatch.setattr(GeneticSearch, "lower_init",
+                        lambda self, *a: Interrupted(original(self, *a)))
     out = tmp_path / "second"
     code, _, err = run_cli([*SMALL, "--out", str(out)], capsys)
     assert code == 130 and err.strip().splitlines()[-1] == (
@@ -269,7 +299,7 @@ def restarts_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny():
     """``(problem, box, search)`` of the TINY settings (one search object: compiled once)."""
-    return cli.build(cli.config_from_args(cli.parser().parse_args(TINY)))
+    return build(cli.config_from_args(cli.parser().parse_args(TINY)))
 
 
 def _history(directory):
@@ -300,7 +330,7 @@ def test_restarts_one_is_todays_run(tmp_path, small_run, tiny):
 
 def test_restarts_report_the_best_search(restarts_run, tiny):
     """The winner is the engine's argmax over the K searches, and its grasp is what one search
-    with its key (restart_keys(seed, K)[winner]) finds."""
+    with its key (restart_keys(key(seed), K)[winner]) finds."""
     r = result_of(restarts_run)
     assert r["restarts"] == K and r["search"]["restarts"] == K
     assert len(r["restart_best_fitness"]) == K and len(r["restart_best_feasible"]) == K
@@ -309,9 +339,10 @@ def test_restarts_report_the_best_search(restarts_run, tiny):
     w = r["best_restart"]
     assert w == int(np.argmax(score))
     assert r["fitness"] == pytest.approx(r["restart_best_fitness"][w], rel=1e-5, abs=1e-6)
-    problem, box, search = tiny
-    keys = cli.restart_keys(0, K)
     import jax
+
+    problem, box, search = tiny
+    keys = restart_keys(jax.random.key(0), K)
 
     data = [tuple(np.ravel(jax.random.key_data(k)).tolist()) for k in keys]
     assert data[0] == tuple(np.ravel(jax.random.key_data(jax.random.key(0))).tolist())
@@ -378,9 +409,9 @@ def test_restarts_from_toml(tmp_path):
 
     path = tmp_path / "r.toml"
     path.write_text("[search]\nrestarts = 4\n")
-    assert resolve(toml=load_toml(path)).search.restarts == 4
-    assert resolve(toml=load_toml(path), flags={"search": {"restarts": 2}}).search.restarts == 2
-    assert resolve().search.restarts == 1
+    assert resolve(toml=load_toml(path)).restarts == 4
+    assert resolve(toml=load_toml(path), flags={"search": {"restarts": 2}}).restarts == 2
+    assert resolve().restarts == 1
 
 
 def test_restarts_from_toml_pick(tmp_path):
@@ -388,9 +419,9 @@ def test_restarts_from_toml_pick(tmp_path):
 
     path = tmp_path / "r.toml"
     path.write_text('[search]\nrestarts = 3\npick = "physics"\n')
-    assert resolve(toml=load_toml(path)).search.pick == "physics"
-    assert resolve().search.pick == "fitness"
-    assert "pick" not in resolve().search.to_dict()  # run_config.json as before
+    assert resolve(toml=load_toml(path)).pick == "physics"
+    assert resolve().pick == "fitness"
+    assert "pick" not in resolve().search_table()  # run_config.json as before
 
 
 def test_pick_physics_reports_the_best_restart_that_holds(tmp_path, capsys, restarts_run, tiny):
@@ -407,14 +438,14 @@ def test_pick_physics_reports_the_best_restart_that_holds(tmp_path, capsys, rest
     assert r["pick"] == "physics" and len(held) == K
     _, state, _, _ = cli.load_checkpoint(str(restarts_run))  # the same K searches
     problem, box, search = tiny
-    order = cli.restart_ranking(search, state)
+    order = restart_ranking(search, state)
     assert order[0] == result_of(restarts_run)["best_restart"]
     for i in range(K):  # the verdicts are those of the hold test of each restart's grasp
-        q = search.genome(cli.restart_state(state, i).best_genome)
+        q = search.genome(restart_state(state, i).best_genome)
         assert validate_grasp(problem.hand, box, q).success == held[i]
     expect = next((i for i in order if held[i]), order[0])
     assert r["best_restart"] == expect
-    winner = cli.restart_state(state, expect)
+    winner = restart_state(state, expect)
     assert r["joint_angles"] == np.asarray(search.genome(winner.best_genome), float).tolist()
 
 
@@ -425,20 +456,45 @@ def test_compilation_cache_settings(tmp_path, monkeypatch):
     with pytest.raises(cli.ConfigError):
         cli.parser().parse_args(["--no-cache", "--cache-dir", "x"])
     monkeypatch.setenv("JAXGRASP_CACHE_DIR", str(tmp_path / "c"))
-    assert cli.default_cache_dir() == str(tmp_path / "c")
+    assert default_cache_dir() == str(tmp_path / "c")
     monkeypatch.delenv("JAXGRASP_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    assert cli.default_cache_dir() == os.path.join(str(tmp_path), "jaxgrasp", "xla")
+    assert default_cache_dir() == os.path.join(str(tmp_path), "jaxgrasp", "xla")
     before = jax.config.jax_compilation_cache_dir
     try:
         jax.config.update("jax_compilation_cache_dir", None)
-        assert cli.use_compilation_cache(None) is None  # --no-cache: stays off
+        assert use_compilation_cache(None) is None  # --no-cache: stays off
         assert jax.config.jax_compilation_cache_dir is None
         (tmp_path / "file").write_text("")
-        assert cli.use_compilation_cache(str(tmp_path / "file" / "d")) is None  # cannot be made
+        assert use_compilation_cache(str(tmp_path / "file" / "d")) is None  # cannot be made
         d = str(tmp_path / "d")
-        assert cli.use_compilation_cache(d) == d and os.path.isdir(d)
+        assert use_compilation_cache(d) == d and os.path.isdir(d)
         assert jax.config.jax_compilation_cache_dir == d
-        assert cli.use_compilation_cache(str(tmp_path / "e")) == d  # one configured: kept
+        assert use_compilation_cache(str(tmp_path / "e")) == d  # one configured: kept
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_run_config_round_trip_and_the_search_table(tmp_path):
+    """Every [search] key of the TOML reaches the GA settings (SearchConfig) or the run's,
+    and run_config.json's table reads back into the same config."""
+    from jaxgrasp.config import SEARCH_KEYS, RunConfig, load_toml, resolve
+
+    path = tmp_path / "s.toml"
+    path.write_text("[search]\npopulation = 30\ngenerations = 12\nseed = 4\nnum_elites = 3\n"
+                    "tournament_size = 4\ncrossover = 'uniform'\ncrossover_rate = 0.8\n"
+                    "crossover_groups = 2\nmutation = 'uniform'\nmutation_rate = 0.2\n"
+                    "mutation_scale = 0.2\nmutation_scale_final = 0.02\nbounds = 'clip'\n"
+                    "chunk = 5\nrestarts = 2\npick = 'physics'\n")
+    cfg = resolve(toml=load_toml(path))
+    assert cfg.search.population_size == 30 and cfg.search.num_elites == 3
+    assert cfg.search.crossover == "uniform" and cfg.search.bounds == "clip"
+    assert (cfg.generations, cfg.seed, cfg.chunk, cfg.restarts, cfg.pick) == (
+        12, 4, 5, 2, "physics")
+    table = cfg.search_table()
+    assert tuple(table) == SEARCH_KEYS and table["population"] == 30
+    assert table["mutation_scale_final"] == 0.02
+    assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    _, _, search = build(cfg)
+    assert search.generations == 12 and search.config.tournament_size == 4
+    assert float(search.config.mutation_scale(12)) == pytest.approx(0.02)
