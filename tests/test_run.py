@@ -307,7 +307,7 @@ def _history(directory):
         return list(csv.DictReader(f))
 
 
-def test_restarts_one_is_todays_run(tmp_path, small_run, tiny):
+def test_restarts_one_is_the_single_search(tmp_path, small_run, tiny):
     """--restarts 1 (the default) is the single search of --seed, written as before."""
     import jax
 
