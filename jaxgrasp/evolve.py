@@ -1055,7 +1055,8 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
     Args:
       keys: ``[B]`` PRNG keys (``jax.random.split(key, B)``), one per search.
       args: problem data for the fitness; each batched along axis 0 (``in_axes=0``, e.g. B boxes)
-        or shared by every search (``None``); a tuple gives one entry per argument.
+        or shared by every search (``None``); a tuple gives one entry per argument. With no
+        ``args`` the search's bound ``fitness_args`` are passed, shared by every search.
       state: ``None`` (each search starts from ``init``), or a batched :class:`EvolutionState`
         (every leaf ``[B, ...]``, e.g. the ``.state`` of an earlier ``run_batch`` with the same
         keys) to continue: a batch run in chunks of generations, or resumed from
@@ -1074,6 +1075,8 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
 
     Returns a :class:`RunResult` whose every leaf has a leading ``[B]`` axis.
     """
+    if not args and search.fitness_args:  # the bound data: one problem for every search
+        args, in_axes = search.fitness_args, None
     axes = in_axes if isinstance(in_axes, tuple) else (in_axes,) * len(args)
     if len(axes) != len(args):
         raise ValueError("in_axes must have one entry per argument")

@@ -133,8 +133,8 @@ class FitnessParams(NamedTuple):
             the promise, faster on a CPU); a box that breaks it gets a NaN sphere area (so a
             NaN fitness, which the engine treats as infeasible) instead of a wrong one.  A
             box known at trace time (bound into the fitness rather than passed as a jit
-            argument) is checked directly and needs no promise.
-            :func:`jaxgrasp.run.build` sets it from the configured box.
+            argument) is checked directly and needs no promise.  ``GraspProblem.search``
+            sets it from the bound object.
     """
 
     sphere_radius: Any = 0.375

@@ -650,3 +650,11 @@ def test_bound_fitness_args_equal_passed_args():
     assert_same_run(bound.run(key, 5, other), plain.run(key, 5, other))
     lowered = bound.lower_init(key)
     assert tree_equal(lowered.compile()(key, TARGET), plain.init(key, TARGET))
+
+
+def test_run_batch_passes_the_bound_fitness_args():
+    bound = GeneticSearch(shifted_sphere, LO, HI, population_size=16, fitness_args=(TARGET,))
+    keys = jax.random.split(jax.random.key(5), 3)
+    a = run_batch(bound, keys, num_generations=6)
+    b = run_batch(bound, keys, TARGET, num_generations=6, in_axes=None)
+    assert tree_equal(a.state, b.state)
