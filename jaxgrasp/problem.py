@@ -34,7 +34,7 @@ from jaxgrasp import metrics
 from jaxgrasp.evolve import SearchConfig
 from jaxgrasp.hands import Hand, salisbury_hand
 from jaxgrasp.objectives import objective_weights
-from jaxgrasp.objects import Box
+from jaxgrasp.objects import GraspObject
 from jaxgrasp.search import GraspSearch
 
 __all__ = ["GraspProblem"]
@@ -46,7 +46,8 @@ class GraspProblem:
 
     Args:
         hand: the hand (default :func:`~jaxgrasp.hands.salisbury_hand`).
-        obj: the object to grasp (a :class:`~jaxgrasp.objects.Box`), bound for
+        obj: the object to grasp (a :class:`~jaxgrasp.objects.GraspObject`, e.g. a
+            :class:`~jaxgrasp.objects.Box`), bound for
             :meth:`search` and :meth:`report`; ``None``: pass one to every call.
         objective: the base weights: a name of :data:`~jaxgrasp.objectives.OBJECTIVES`
             (default ``"paper"``, Fernandez & Walker's plain sum) or a ``term -> weight``
@@ -64,7 +65,7 @@ class GraspProblem:
     """
 
     hand: Hand = dataclasses.field(default_factory=salisbury_hand)
-    obj: Box | None = None
+    obj: GraspObject | None = None
     objective: str | Mapping[str, float] = "paper"
     weights: Mapping[str, float] | None = None
     params: fit.FitnessParams = dataclasses.field(default_factory=fit.FitnessParams)
@@ -181,14 +182,14 @@ class GraspProblem:
         """Literature metrics of one grasp at full accuracy (traceable; arrays).
 
         ``epsilon``: signed Ferrari-Canny Q1 of the fingertip contacts (object-centre
-        reference, torque scale = the box half-diagonal); ``force_closure``;
+        reference, torque scale = its largest centre-surface distance); ``force_closure``;
         ``grasp_isotropy``: least singular value of the grasp matrix; ``fingers_touching``:
         fingertips touching the object; ``all_spheres_touch``.
         """
         obj = self._object(obj)
         ctx = self.context(q, obj, params)
         points, normals, active, model = metrics.grasp_contacts(ctx)
-        center = obj.position
+        center = obj.center
         q1 = metrics.epsilon_quality(points, normals, center, model, mask=active)
         return {
             "epsilon": q1,
