@@ -8,8 +8,8 @@ import pytest
 
 from jaxgrasp import fitness as fit
 from jaxgrasp import metrics as M
-from jaxgrasp.config import HOLD_WEIGHTS, OBJECTIVES, objective_weights
 from jaxgrasp.hands import get_hand
+from jaxgrasp.objectives import OBJECTIVES, objective_weights
 from jaxgrasp.objects import Box
 
 HAND = get_hand("salisbury")
@@ -129,8 +129,9 @@ def test_fingertip_jacobians_match_finite_differences():
 
 def test_hold_objective_and_terms_on_real_grasps():
     assert "hold" in OBJECTIVES
-    assert objective_weights("hold") == HOLD_WEIGHTS
-    assert set(HOLD_WEIGHTS) <= set(fit.TERMS)
+    hold = dict(OBJECTIVES["hold"])
+    assert objective_weights("hold") == hold
+    assert set(hold) <= set(fit.TERMS)
     box = Box((1.0, 1.0, 6.0), (0.0, 0.0, 3.75))
     rng = np.random.default_rng(3)
     lo, hi = np.asarray(HAND.lower), np.asarray(HAND.upper)

@@ -207,7 +207,7 @@ def test_physics_pick_takes_the_best_restart_that_holds(hand, box):
     import jax.numpy as jnp
 
     from jaxgrasp.evolve import GeneticSearch
-    from jaxgrasp.run import physics_pick, restart_ranking
+    from jaxgrasp.search import physics_pick, restart_ranking
 
     class State(NamedTuple):
         best_fitness: jnp.ndarray

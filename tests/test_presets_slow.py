@@ -5,9 +5,8 @@ import numpy as np
 import pytest
 
 from jaxgrasp import fitness
-from jaxgrasp.config import PRESETS, resolve
+from jaxgrasp.config import PRESETS, build, resolve
 from jaxgrasp.evolve import run_batch
-from jaxgrasp.run import build
 
 
 @pytest.mark.slow
@@ -18,7 +17,7 @@ def test_preset_best_grasps_are_feasible_and_touch(preset):
     cfg = resolve(flags=dict(preset=preset))
     problem, box, search = build(cfg)
     keys = jax.vmap(jax.random.key)(np.arange(4))
-    res = run_batch(search, keys, box, num_generations=cfg.search.generations, in_axes=None)
+    res = run_batch(search, keys, box, num_generations=cfg.generations, in_axes=None)
     assert np.all(np.asarray(res.best_feasible))
     touch = jax.vmap(lambda q: fitness.all_spheres_touch(problem.context(q, box)))(
         res.best_genome)
