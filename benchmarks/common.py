@@ -31,8 +31,7 @@ def grasp_setup(cfg=None, **build_kw):
     """``(cfg, problem, box, search)``: the grasp search of ``cfg`` (default: the CLI's default
     job, the paper's Example 1), built as the CLI builds it. Every benchmark builds its grasp
     search here."""
-    from jaxgrasp.config import resolve
-    from jaxgrasp.run import build
+    from jaxgrasp.config import build, resolve
 
     cfg = resolve() if cfg is None else cfg
     problem, box, search = build(cfg, **build_kw)

@@ -11,9 +11,10 @@ seconds; the persistent compilation cache is not used. The programs:
   as in the search) — one copy of the fitness, the unit the others are measured in;
 * ``run``: a whole search (``search.run``: initialisation and generation loop);
 * ``run_resumed``: the generation loop alone (``search.run(..., state=...)``);
-* ``evaluate``: the full report of one grasp (``problem.evaluate``);
-* ``grasp_quality``: the CLI's literature metrics of one grasp (``run.grasp_quality``);
-* ``report``: both, as the CLI compiles them (one program, ``run.report_values``).
+* ``evaluate``: every term and rule of one grasp (``problem.evaluate``);
+* ``grasp_quality``: the literature metrics of one grasp (``problem.quality``);
+* ``report``: both, as the CLI compiles them (one program, ``problem.compile_report()``; its
+  XLA time is JAX's ``backend_compile_duration`` event, the rest is tracing and lowering).
 
 ``--cli R``: also the whole default job, ``python -m jaxgrasp.run --no-cache`` (nothing written), as
 separate processes, R times each way, alternating: its programs compiled one after another
@@ -47,15 +48,35 @@ def _timed(fn, *args) -> dict:
     return {"trace_lower_s": t1 - t0, "xla_s": t2 - t1, "total_s": t2 - t0}
 
 
+def _timed_compile(compile_fn) -> dict:
+    """:func:`_timed` of ``compile_fn()``, which traces, lowers and compiles in one call: the
+    XLA part read from JAX's monitoring events."""
+    import jax.monitoring
+
+    xla = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            xla.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        t0 = time.perf_counter()
+        compile_fn()
+        total = time.perf_counter() - t0
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return {"trace_lower_s": total - sum(xla), "xla_s": sum(xla), "total_s": total}
+
+
 def measure(generations: int, programs=PROGRAMS) -> dict:
     """``{program: {trace_lower_s, xla_s, total_s, per_fitness}}`` for ``programs`` (the
     fitness always: it is the unit of ``per_fitness``)."""
     import jax
     import jax.numpy as jnp
 
-    from jaxgrasp import run as cli
-
-    _, problem, box, search = common.grasp_setup()
+    cfg = common.grasp_config(search=dict(generations=generations))
+    _, problem, box, search = common.grasp_setup(cfg)
     key = jax.random.key(0)
     q = jnp.zeros(problem.genome_shape)
     population = jnp.zeros((search.num_offspring, *problem.genome_shape))
@@ -66,11 +87,9 @@ def measure(generations: int, programs=PROGRAMS) -> dict:
         "run": lambda: _timed(jax.jit(lambda k, b: search.run(k, generations, b)), key, box),
         "run_resumed": lambda: _timed(jax.jit(lambda k, s, b: search.run(k, generations, b,
                                                                      state=s)), key, state, box),
-        "evaluate": lambda: _timed(jax.jit(problem._report_impl), q, box),
-        "grasp_quality": lambda: _timed(jax.jit(lambda q, box: cli.grasp_quality(problem, q,
-                                                                                box)), q, box),
-        "report": lambda: _timed(jax.jit(lambda q, box: cli.report_values(problem, q, box)),
-                                 q, box),
+        "evaluate": lambda: _timed(jax.jit(problem.evaluate), q, box),
+        "grasp_quality": lambda: _timed(jax.jit(problem.quality), q, box),
+        "report": lambda: _timed_compile(problem.compile_report),
     }
     out = {name: job() for name, job in jobs.items() if name == "fitness" or name in programs}
     unit = out["fitness"]["total_s"]

@@ -21,7 +21,7 @@ float64 is available for reference checks.
 The GA (:func:`run_ga`) uses the operators of ``jaxgrasp/evolve.py`` (see its module docstring):
 tournament selection (size 3), subtree crossover of one finger (rate 0.9) keeping the better
 sibling, per-gene Gaussian mutation (rate 1/9, scale annealed 0.1 -> 0.01 of each joint's range
-over the nominal run length, as ``jaxgrasp.run.build`` sets it up), reflection at the bounds,
+over the nominal run length, as ``GraspProblem.search`` sets it up), reflection at the bounds,
 2 elites, infeasible genomes replaced by copies of feasible ones, an initial population redrawn
 up to 10 times where infeasible. Random numbers come from ``numpy.random.Generator`` (PCG64).
 It can run ``B`` independent searches at once (arrays ``[B, N, D]``), the NumPy counterpart of
@@ -383,7 +383,7 @@ def fitness(pb: NumpyGrasp, q: np.ndarray, components: bool = False):
 
 @dataclass(frozen=True)
 class GAConfig:
-    """The GA settings of ``jaxgrasp.run.build(resolve())`` (the paper's Example-1 run)."""
+    """The GA settings of ``jaxgrasp.config.build(resolve())`` (the paper's Example-1 run)."""
 
     population_size: int = 400
     num_elites: int = 2

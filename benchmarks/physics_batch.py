@@ -95,13 +95,17 @@ def _mjx(P, hand, box, grasps, batch: int, steps: int) -> dict:
 
     q = grasps[0][2]
     model = mujoco.MjModel.from_xml_string(P.hand_mjcf(hand, box, q=q))
-    idx = P._index(model)
+    # qpos addresses by the names hand_mjcf gives: joints f{i}_j{j}, the body "object"
+    f, j = np.shape(q)
+    hand_qadr = np.array([[model.joint(f"f{a}_j{b}").qposadr[0] for b in range(j)]
+                          for a in range(f)])
+    obj_qadr = int(model.jnt_qposadr[model.body(P.OBJECT_BODY).jntadr[0]])
     mx = mjx.put_model(model, impl="jax")
     d0 = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, d0, 0)
     dx = mjx.put_data(model, d0, impl="jax")
     qs = jnp.asarray(np.stack([g[2] for g in grasps] * (batch // len(grasps) + 1))[:batch])
-    qadr = jnp.asarray(idx.qadr.ravel())
+    qadr = jnp.asarray(hand_qadr.ravel())
 
     def init(qi):
         return dx.replace(qpos=dx.qpos.at[qadr].set(qi.ravel()), ctrl=qi.ravel())
@@ -123,7 +127,7 @@ def _mjx(P, hand, box, grasps, batch: int, steps: int) -> dict:
     tr = time.perf_counter() - t
     per_step = tr / steps
     proj = per_step * 3100 / batch
-    z = float(out.qpos[0, idx.obj_qadr + 2])
+    z = float(out.qpos[0, obj_qadr + 2])
     print(f"MJX ({jax.default_backend()}) batch {batch}: compile {tc:.1f} s, {per_step * 1e3:.2f} "
           f"ms per batched step -> {1 / proj:.1f} grasps/s projected for 3100 steps")
     print("MJX final object z (m, sanity):", z)

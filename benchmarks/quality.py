@@ -25,9 +25,10 @@ Search ``s`` of a case uses ``jax.random.key(s)``, so each grasp is the one
 finds (for a random box: with ``--size/--position/--euler`` from the JSON).
 
 Restarts: with ``--restarts K`` (default 1) each grasp of a (case, seed) is the best of K
-independent searches, the keys :func:`jaxgrasp.run.restart_keys` ``(s, K)`` and the winner
-ranked by the objective's search fitness as the engine ranks (feasible first; ties to the first
-restart, :meth:`~jaxgrasp.evolve.GeneticSearch.best_index`): the grasp
+independent searches, the keys :func:`jaxgrasp.search.restart_keys`
+``(jax.random.key(s), K)`` and the winner ranked by the objective's search fitness as the
+engine ranks (feasible first; ties to the first restart,
+:meth:`~jaxgrasp.evolve.GeneticSearch.best_index`): the grasp
 ``python -m jaxgrasp.run ... --seed s --restarts K`` reports. Only the winners are evaluated
 (Q1, force closure); every restart's best grasp is hold-tested, so the table's "pick physics"
 column is the success rate of ``--pick physics`` (the best restart, in the same ranking, whose
@@ -307,20 +308,21 @@ def _config(objective, case, settings):
 
 
 def _evaluator(problem):
-    """jit(vmap) of the per-grasp numbers of one objective's problem."""
+    """jit(vmap) of the per-grasp numbers of one objective's problem: its evaluation
+    (``problem.evaluate``), its literature metrics (``problem.quality``) and which fingertips
+    touch."""
     import jax
 
-    from jaxgrasp import fitness, metrics
+    from jaxgrasp import metrics
 
     def one(q, box):
         ev = problem.evaluate(q, box)
-        ctx = problem.context(q, box)
-        points, normals, active, model = metrics.grasp_contacts(ctx)
-        q1 = metrics.epsilon_quality(points, normals, box.position, model, mask=active)
-        fc = metrics.force_closure(points, normals, box.position, model, mask=active, q1=q1)
+        quality = problem.quality(q, box)
+        _, _, active, _ = metrics.grasp_contacts(problem.context(q, box))
         return dict(fitness=ev["fitness"], feasible=ev["feasible"], rules=ev["rules"],
-                    components=ev["components"], all_touch=fitness.all_spheres_touch(ctx),
-                    q1=q1, force_closure=fc, contacts=active)
+                    components=ev["components"], all_touch=quality["all_spheres_touch"],
+                    q1=quality["epsilon"], force_closure=quality["force_closure"],
+                    contacts=active)
 
     return jax.jit(jax.vmap(one))
 
@@ -338,7 +340,7 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     from jaxgrasp.evolve import run_batch
     from jaxgrasp.objects import Box, stack_boxes
     from jaxgrasp.physics import validate_many
-    from jaxgrasp.run import pick_held, restart_keys
+    from jaxgrasp.search import pick_held, restart_keys
 
     seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
@@ -347,7 +349,7 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     _, problem, _, search = common.grasp_setup(cfgs[0], thick_box=thick)
     boxes = [Box(size=c.size, position=c.position, rotation=c.rotation()) for c in cfgs]
     # [seeds * k]: seed-major, then the k restarts of a seed (k = 1: jax.random.key(seed))
-    seed_keys = jnp.concatenate([restart_keys(s, k) for s in range(seeds)])
+    seed_keys = jnp.concatenate([restart_keys(jax.random.key(s), k) for s in range(seeds)])
 
     def call(case_boxes):
         keys = jnp.concatenate([seed_keys] * len(case_boxes))
@@ -489,7 +491,8 @@ def _settings(args) -> dict:
 
 
 def main(argv=None) -> int:
-    from jaxgrasp.config import OBJECTIVES, PRESETS, ConfigError
+    from jaxgrasp.config import PRESETS, ConfigError
+    from jaxgrasp.objectives import OBJECTIVES
 
     args = parser().parse_args(argv)
     settings = _settings(args)

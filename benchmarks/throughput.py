@@ -9,7 +9,8 @@ Every case uses the paper's full fitness (sphere area, triangle area, angle spre
 planes, raccoon angle and every feasibility rule) of the Salisbury hand and the long box
 (``benchmarks.common.grasp_setup()``: the CLI's default Example-1 setup). Cases:
 
-1. ``paper``: one search, population 400, ``--paper-generations`` generations (5000).
+1. ``paper``: one search, population 400, ``--paper-generations`` generations (5000), over
+   which the mutation scale anneals (``python -m jaxgrasp.run --generations G``).
 2. ``fitness``: the fitness alone, vmapped over populations ``--populations``.
 3. ``batch``: ``B`` independent searches at once (``--batch``), ``--batch-generations`` each;
    timed through ``jaxgrasp.evolve.run_batch`` (default ``chunk_size="auto"``: one vmap on a
@@ -119,11 +120,12 @@ def _ga_config(cfg, search):
                                                                    "reflect", 1):
         raise SystemExit("the NumPy/DEAP baselines implement subtree crossover of one group, "
                          "Gaussian mutation and reflection only")
-    return GAConfig(population_size=s.population, num_elites=s.num_elites,
+    return GAConfig(population_size=s.population_size, num_elites=s.num_elites,
                     tournament_size=s.tournament_size, crossover_rate=s.crossover_rate,
                     crossover_groups=s.crossover_groups, mutation_rate=s.mutation_rate,
-                    mutation_scale=s.mutation_scale, mutation_scale_final=s.mutation_scale_final,
-                    schedule_steps=max(s.generations, 1),
+                    mutation_scale=s.mutation_scale,
+                    mutation_scale_final=cfg.mutation_scale_final,
+                    schedule_steps=max(cfg.generations, 1),
                     init_rounds=search.config.init_rounds)
 
 
@@ -514,7 +516,9 @@ def main(argv=None) -> dict:
 
     from benchmarks import numpy_baseline as nb
 
-    cfg, problem, box, search = common.grasp_setup()
+    # the CLI's default job, its mutation schedule spanning the paper case's generations
+    cfg = common.grasp_config(search=dict(generations=args.paper_generations))
+    cfg, problem, box, search = common.grasp_setup(cfg)
     pb = nb.make_problem(problem, box, dtype=np.dtype(args.numpy_dtype).type)
     ga = _ga_config(cfg, search)
     is_gpu = jax.default_backend() == "gpu"

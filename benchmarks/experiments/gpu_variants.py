@@ -15,12 +15,13 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
 * ``unroll=N``: ``SearchConfig.unroll = N`` (generations per iteration of the compiled loop).
 * ``cmdbuf``: XLA command buffers (CUDA graphs) for while loops and conditionals.
 * ``unred``: every ``jnp.sum/all/any/max/min`` of at most 64 elements per genome in the fitness
-  and kinematics written as a chain of elementwise operations (no reduction kernels).
-* ``nostore``: ``kinematics.store_once`` as the identity: the joint sines and cosines and the
+  (``fitness``, ``geometry``, ``terms``, ``rules``, ``objects``) and kinematics written as a
+  chain of elementwise operations (no reduction kernels).
+* ``nostore``: ``tracing.store_once`` as the identity: the joint sines and cosines and the
   box-frame fingertip centres and directions are recomputed inside the kernels that read
   them instead of stored first.
-* ``nobarrier``: the fitness's optimization barrier (the sphere area's per-finger operands,
-  stored once for XLA:CPU) as the identity.
+* ``nobarrier``: ``tracing.barrier``, the optimization barrier of the sphere area's
+  per-finger operands (stored once for XLA:CPU), as the identity.
 * ``refill-scatter`` / ``refill-comparison``: the compaction of infeasible slots
   (``evolve._compaction``) by that form (``evolve._refill_by_*``) on every platform: a
   cumulative sum and a scatter (the CPU's form) or two ``[N, N]`` comparison-sums (the GPU's
@@ -51,17 +52,6 @@ import time
 VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "nobarrier", "refill-scatter",
             "refill-comparison")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-
-
-class _Override:
-    """``module`` with some attributes replaced (``_Override(jax.lax, cond=...)``)."""
-
-    def __init__(self, module, **attrs):
-        self._module = module
-        self.__dict__.update(attrs)
-
-    def __getattr__(self, name):
-        return getattr(self._module, name)
 
 
 class _UnrolledReductions:
@@ -111,19 +101,19 @@ def _apply(variant: str) -> int:
     ``a+b`` applies ``a`` and ``b``."""
     import jax.numpy as jnp
 
-    from jaxgrasp import evolve, fitness, kinematics
+    from jaxgrasp import evolve, fitness, geometry, kinematics, objects, rules, terms, tracing
 
     if "+" in variant:
         return max(_apply(v) for v in variant.split("+"))
     if variant.startswith("unroll="):
         return int(variant.split("=", 1)[1])
     if variant == "unred":
-        fitness.jnp = kinematics.jnp = _UnrolledReductions(jnp)
+        for module in (fitness, geometry, terms, rules, objects, kinematics):
+            module.jnp = _UnrolledReductions(jnp)
     elif variant == "nostore":
-        kinematics.store_once = lambda values, ref: tuple(values)
+        tracing.store_once = lambda values, ref: tuple(values)
     elif variant == "nobarrier":
-        fitness.jax = _Override(fitness.jax, lax=_Override(
-            fitness.jax.lax, optimization_barrier=lambda x: x))
+        tracing.barrier = lambda x: x
     elif variant.startswith("refill-"):
         form = getattr(evolve, "_refill_by_" + variant.split("-", 1)[1], None)
         if form is None:
@@ -141,11 +131,12 @@ def _child(variant: str, generations: int, batch: int, batch_generations: int,
 
     import jax
 
-    from benchmarks.common import grasp_setup, time_repeats
+    from benchmarks.common import grasp_config, grasp_setup, time_repeats
     from jaxgrasp import evolve
 
-    _, _, box, search = grasp_setup()
-    if unroll > 1:
+    # the mutation schedule spans the paper run (the batch runs its first generations)
+    _, _, box, search = grasp_setup(grasp_config(search=dict(generations=generations or 5000)))
+    if unroll > 1:  # a plain GeneticSearch of the same fitness and (annealed) settings
         search = evolve.GeneticSearch(search.fitness, search.lower, search.upper,
                                       **{**dataclasses.asdict(search.config), "unroll": unroll})
     row = dict(variant=variant, device=str(jax.devices()[0].device_kind), jax=jax.__version__)
@@ -199,10 +190,10 @@ def profile(batch: int, variant: str = "base", chunk: int | None = None) -> dict
     _apply(variant)
     import jax
 
-    from benchmarks.common import grasp_setup
+    from benchmarks.common import grasp_config, grasp_setup
     from jaxgrasp import evolve
 
-    _, _, box, search = grasp_setup()
+    _, _, box, search = grasp_setup(grasp_config(search=dict(generations=200)))
     cases = {"paper": (200, lambda g: search.run(jax.random.key(1), g, box).best_fitness)}
     if batch:
         keys = jax.random.split(jax.random.key(3), batch)

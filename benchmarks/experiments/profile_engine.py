@@ -49,7 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]  # the repository
 FREE = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "after-all",
         "opt-barrier"}
 

@@ -57,16 +57,16 @@ def _cases(thick: bool):
     full = GraspProblem(params=params)
     yield "fitness (all terms + rules)", full
     yield "kinematics only", GraspProblem(
-        params=params, weights={}, rules=(),
+        params=params, objective={}, rules=(),
         extra_terms={"fk": lambda c: jnp.sum(c.kin.segment_ends)
                      + jnp.sum(c.kin.distal_directions)})
     yield "terms only (no rules)", GraspProblem(params=params, rules=())
-    yield "rules only (no terms)", GraspProblem(params=params, weights={})
+    yield "rules only (no terms)", GraspProblem(params=params, objective={})
     for name in fit.TERMS:
         if name in full.weights:
-            yield f"  term {name}", GraspProblem(params=params, weights={name: 1.0}, rules=())
+            yield f"  term {name}", GraspProblem(params=params, objective={name: 1.0}, rules=())
     for name in fit.DEFAULT_RULES:
-        yield f"  rule {name}", GraspProblem(params=params, weights={}, rules=(name,))
+        yield f"  rule {name}", GraspProblem(params=params, objective={}, rules=(name,))
 
 
 def main() -> None:
