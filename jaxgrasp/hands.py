@@ -29,9 +29,9 @@ Default hand: Salisbury (Stanford/JPL) hand
 -------------------------------------------
 Three identical digits (two fingers side by side and an opposing thumb), each
 yaw -> proximal flexion -> distal flexion; the yaw axis is perpendicular to the two parallel
-flexion axes (US patent 4,921,293, Ruoff & Salisbury).  No published link lengths, radii or
-joint limits were found; the values below are the team's *suggested* defaults
-(the project notes REFERENCES.md, marked "suggested"):
+flexion axes (US patent 4,921,293, Ruoff & Salisbury).  The hand's link lengths, radii and
+joint limits are not published; the values below are jaxgrasp's defaults, of the hand's
+proportions (an index-finger-sized digit, the distal link 1/sqrt(2) of the proximal one):
 
 ==========================  ===========================  ==================================
 quantity                    default                      note
