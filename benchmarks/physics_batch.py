@@ -5,8 +5,9 @@
 
 Measures (1) serial CPU MuJoCo hold tests per second, (2) the same on a process pool,
 (3) MJX: compile time and the time of ``--mjx-steps`` vmapped ``mjx.step`` calls for a batch of
-models with the same settings, projected to the protocol's 3100 steps per grasp
-(squeeze 100 + 6 directions x 500). MJX physics is only timed, not used for verdicts.
+models with the same settings, projected to the hold test's steps per grasp
+(:func:`protocol_steps`: the two squeeze ramps and the six pushes of
+``physics.ValidationConfig``). MJX physics is only timed, not used for verdicts.
 
 Results: ``benchmarks/results/physics-batch_<device>.json`` (``<device>`` JAX's default device,
 which runs MJX; ``--json`` elsewhere), overwritten by the next run.
@@ -37,6 +38,14 @@ def pinch(pen=0.0, z=2.6, box_x=1.0, l1=2.0, l2=1.414, rt=0.375):
     q[0, 1:] = q[1, 1:] = ik(1.0 - tx, z)
     q[2, 1:] = ik(1.0 - tx, z)
     return q
+
+
+def protocol_steps(P) -> int:
+    """Simulation steps of one hold test with ``P.ValidationConfig()`` (``P`` the
+    ``jaxgrasp.physics`` module): pregrasp -> grasp -> squeeze ramps, then each push."""
+    cfg = P.ValidationConfig()
+    ramps = 2 * cfg.squeeze_waypoints * cfg.squeeze_substeps
+    return ramps + len(P.DIRECTIONS) * int(round(cfg.force_duration / cfg.timestep))
 
 
 def main(argv=None) -> dict:
@@ -126,10 +135,11 @@ def _mjx(P, hand, box, grasps, batch: int, steps: int) -> dict:
     jax.block_until_ready(out.qpos)
     tr = time.perf_counter() - t
     per_step = tr / steps
-    proj = per_step * 3100 / batch
+    total = protocol_steps(P)
+    proj = per_step * total / batch
     z = float(out.qpos[0, obj_qadr + 2])
     print(f"MJX ({jax.default_backend()}) batch {batch}: compile {tc:.1f} s, {per_step * 1e3:.2f} "
-          f"ms per batched step -> {1 / proj:.1f} grasps/s projected for 3100 steps")
+          f"ms per batched step -> {1 / proj:.1f} grasps/s projected for {total} steps")
     print("MJX final object z (m, sanity):", z)
     return {"backend": jax.default_backend(), "batch": batch, "steps": steps,
             "compile_and_first_run_s": tc, "run_s": tr, "per_batched_step_s": per_step,
