@@ -70,7 +70,7 @@ __all__ = [
     "weighted_sum",
     "feasibility",
     "evaluate",
-    # re-exported from the parts, for callers of the single-module layout
+    # the terms and rules, re-exported so that one namespace holds the whole fitness
     "all_spheres_touch",
     "sphere_area_term",
     "triangle_area",

@@ -50,7 +50,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp.geometry import safe_normalize
-from jaxgrasp.objects import box_contacts, box_face_margins
+from jaxgrasp.objects import box_contacts as contacts_from_box  # the metrics' name
+from jaxgrasp.objects import box_face_margins
 from jaxgrasp.units import INCHES_PER_METRE
 
 __all__ = [
@@ -504,37 +505,6 @@ def force_closure(
     active = None if mask is None else jnp.asarray(mask, bool)
     G = grasp_matrix(points, normals, center, model, active=active, scaled=True)
     return (q > tol) & (min_singular_value(G) > rank_tol)
-
-
-def contacts_from_box(
-    box_center: Array,
-    box_rotation: Array,
-    half_extents: Array,
-    fingertips: Array,
-    fingertip_radius: Array | float,
-    touch_tolerance: float = 0.05,
-):
-    """Fingertip contacts on an oriented box given by its arrays (see
-    :func:`jaxgrasp.objects.box_contacts`).
-
-    Args:
-        box_center: ``[3]`` box centre, hand frame (in).
-        box_rotation: ``[3, 3]`` hand-from-object rotation.
-        half_extents: ``[3]`` half side lengths (in).
-        fingertips: ``[F, 3]`` fingertip sphere centres, hand frame (in).
-        fingertip_radius: ``[]`` or ``[F]`` fingertip radius (in).
-        touch_tolerance: a fingertip touches when the signed distance of its centre to the box
-            is below ``fingertip_radius + touch_tolerance`` (in); default 0.05 in.
-
-    Returns:
-        ``points [F, 3]``: closest point on the box surface to each fingertip centre (hand
-        frame); ``normals [F, 3]``: unit normals pointing INTO the object (outside the box:
-        from the fingertip centre towards the closest point, so edges and corners blend
-        continuously; inside or on the surface: minus the nearest face normal);
-        ``active [F] bool``.
-    """
-    return box_contacts(box_center, box_rotation, half_extents, fingertips, fingertip_radius,
-                        touch_tolerance)
 
 
 def epsilon_term(
