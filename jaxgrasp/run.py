@@ -229,7 +229,7 @@ def summary(result: dict) -> str:
     if qual:
         lines.append(f"  quality: Q1 {qual['epsilon']:.4f}, force closure "
                      f"{'yes' if qual['force_closure'] else 'no'}, "
-                     f"{qual['fingers_touching']} fingertips touching")
+                     f"{qual['fingers_touching']:g} fingertips touching")
     if result.get("restarts"):
         fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
         lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "
