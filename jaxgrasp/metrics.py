@@ -51,7 +51,7 @@ import numpy as np
 
 from jaxgrasp.geometry import safe_normalize
 from jaxgrasp.objects import box_contacts as contacts_from_box  # the metrics' name
-from jaxgrasp.objects import box_face_margins
+from jaxgrasp.objects import box_face_margins as face_margins  # the metrics' name
 from jaxgrasp.units import INCHES_PER_METRE
 
 __all__ = [
@@ -756,20 +756,6 @@ def squeeze_rotation_from_context(ctx) -> Array:
 # ----------------------------------------------------------------------------- face margin
 #: Margins beyond this (in) earn nothing more in the ``face_margin`` term.
 FACE_MARGIN_CAP = 0.2
-
-
-def face_margins(box_center: Array, box_rotation: Array, half_extents: Array,
-                 fingertips: Array) -> Array:
-    """How far inside its face each fingertip's contact point lies: ``[F]`` (in, >= 0).
-
-    The contact face of a fingertip centre is the face it is most outside of (local axis
-    ``a`` with the largest ``|p_a| - h_a``; for a centre inside the box, the nearest face);
-    the margin is the distance of the closest box point to that face's boundary,
-    ``min_{b != a} (h_b - |clip(p_b)|)``: 0 on an edge or corner, ``min(h_b)`` at the face
-    centre.  ``box_center [3]``, ``box_rotation [3, 3]`` (hand-from-object),
-    ``half_extents [3]``, ``fingertips [F, 3]`` (hand frame, in).
-    """
-    return box_face_margins(box_center, box_rotation, half_extents, fingertips)
 
 
 def face_margin_from_context(ctx) -> Array:
