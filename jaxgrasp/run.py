@@ -50,16 +50,14 @@ def parser() -> argparse.ArgumentParser:
     add("--seed", type=int, help="random seed (default 0)")
     add("--restarts", type=int, metavar="K",
         help="independent searches, run together; the best is reported (default 1)")
-    add("--pick", metavar="fitness|physics", help="which restart is reported: the best fitness "
-        "(default) or the best that holds in the MuJoCo hold test (needs --restarts K > 1 and "
-        "mujoco)")
+    add("--pick", metavar="fitness|physics", help="the restart reported: the best (default) or "
+        "the best that holds in the MuJoCo hold test (needs --restarts K > 1 and mujoco)")
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     add("--sphere-radius", type=float, help="virtual-sphere radius, in (default 0.375)")
     add("--max-penetration", type=float, help="largest fingertip penetration, in (default 0.05)")
     add("--chunk", type=int, help="generations per progress/checkpoint step (250)")
-    add("--out", metavar="DIR", help="write result.json, history.csv, grasp.png, "
-        "convergence.png and checkpoint.npz here")
+    add("--out", metavar="DIR", help="write the results (result.json, history, pictures) here")
     add("--resume", metavar="DIR", help="continue the interrupted run saved in DIR")
     add("--validate", action="store_true", help="also hold-test the grasp in MuJoCo (needs mujoco)")
     add("--no-plots", action="store_true", help="skip the PNG pictures")
@@ -68,14 +66,12 @@ def parser() -> argparse.ArgumentParser:
                      help="show a progress bar (default: when stderr is a terminal)")
     bar.add_argument("--no-progress", dest="progress", action="store_false")
     add("--compile-threads", type=int, metavar="N", default=3 if (os.cpu_count() or 1) > 2 else 2,
-        help="threads that compile the programs ahead, side by side (default 3, 2 on a machine "
-        "of 2 cores or fewer; 0: each when first needed)")
+        help="threads compiling the programs ahead (default 3, 2 on <= 2 cores; 0: none)")
     cache = p.add_mutually_exclusive_group()
     cache.add_argument("--cache-dir", metavar="DIR",
                        help="persistent XLA compilation cache (default $JAXGRASP_CACHE_DIR, else "
                        "~/.cache/jaxgrasp/xla; a repeated run then skips most compilation)")
-    cache.add_argument("--no-cache", action="store_true",
-                       help="compile everything afresh, write no cache")
+    cache.add_argument("--no-cache", action="store_true", help="compile afresh, write no cache")
     return p
 
 
@@ -214,6 +210,10 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
     return state, history, wall_before + time.perf_counter() - t0, interrupted or stop.requested
 
 
+def _weighted(result: dict) -> dict:  # the terms that carry weight: summary and picture
+    return {k: v for k, v in result["components"].items() if result["weights"].get(k)}
+
+
 def summary(result: dict) -> str:
     """The printed summary: the fitness, the terms that carry weight, the quality block."""
     lines = [f"jaxgrasp {result['jaxgrasp_version']}: {result['preset']} "
@@ -221,7 +221,7 @@ def summary(result: dict) -> str:
              f"population {result['population']}, {result['generations']} generations, "
              f"seed {result['seed']}",
              f"  fitness   {result['fitness']:.4f}   feasible: {result['feasible']}"]
-    weighted = {k: v for k, v in result["components"].items() if result["weights"].get(k)}
+    weighted = _weighted(result)
     width = max([16] + [len(name) for name in weighted])
     for name, value in weighted.items():
         lines.append(f"  {name:<{width}} {value:10.4f}   x weight {result['weights'][name]:g}")
@@ -269,7 +269,7 @@ def write_outputs(directory: str, result: dict, history: dict, problem, q, plots
         title = (f"{result['preset']}: fitness {result['fitness']:.3f}"
                  f"{'' if result['feasible'] else ' (INFEASIBLE)'}")
         viz.plot_grasp(problem.hand, q, problem.obj, result["sphere_radius"], title=title,
-                       components=result["components"],
+                       components=_weighted(result),
                        path=os.path.join(directory, "grasp.png"))
         viz.plot_convergence(history, path=os.path.join(directory, "convergence.png"))
 
