@@ -69,6 +69,8 @@ import numpy as np
 
 __all__ = [
     "FingerRoles",
+    "Coupling",
+    "HandInfo",
     "Hand",
     "Finger",
     "make_hand",
@@ -111,6 +113,51 @@ class FingerRoles:
         return self.fingers[0], self.fingers[1], self.thumb
 
 
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class Coupling:
+    """A joint that follows another joint of its finger (static).
+
+    Joint ``joint`` of finger ``finger`` takes the angle ``offset + scale * q[finger, source]``
+    (rad); its own genome entry is fixed at 0 (range ``[0, 0]``) and not searched.
+    """
+
+    finger: int
+    joint: int
+    source: int
+    scale: float = 1.0
+    offset: float = 0.0
+
+
+@jax.tree_util.register_static
+@dataclasses.dataclass(frozen=True)
+class HandInfo:
+    """Where a hand comes from and how its arrays map onto its model (static, hashable).
+
+    Attributes:
+        name: the hand's name (``"salisbury"``, ``"shadow"``, a model file's stem).
+        model_path: the MJCF file it was read from, or ``None`` (a hand built in code).
+        root_body: the MJCF name of the body whose frame is the hand frame, or ``None``.
+        joint_names: ``[F][J]`` the MJCF name of every joint of the arrays; ``None`` for a
+            padding joint (see :func:`hand_from_fingers`).
+        fingertip_names: ``[F]`` the name of each fingertip (its MJCF geom, site or body).
+        couplings: joints that follow another joint (:class:`Coupling`).
+        fixed_joints: ``(name, angle)`` of the model's hinge joints that are not searched
+            (joints above the root body, fingers left out), held at that angle, rad.
+        model_unit: metres per length unit of the model file (MJCF: 1.0); the hand's
+            arrays are in inches whatever the model's unit.
+    """
+
+    name: str = "custom"
+    model_path: str | None = None
+    root_body: str | None = None
+    joint_names: tuple[tuple[str | None, ...], ...] = ()
+    fingertip_names: tuple[str, ...] = ()
+    couplings: tuple[Coupling, ...] = ()
+    fixed_joints: tuple[tuple[str, float], ...] = ()
+    model_unit: float = 1.0
+
+
 #: ``palm_planes`` of a palm that is the half-space ``z <= 0`` of the hand frame.
 PALM_BELOW_Z0 = np.array([[[0.0, 0.0, 1.0, 0.0]]])
 
@@ -134,6 +181,8 @@ class Hand(NamedTuple):
             outward normal, hand frame, in); ``P = 0``: no palm.  A padded row
             ``(0, 0, 0, -1)`` never bounds a solid.
         roles: :class:`FingerRoles` (static).
+        info: :class:`HandInfo` (static): the model the hand comes from, joint names and
+            couplings.
     """
 
     base_positions: jax.Array
@@ -147,6 +196,7 @@ class Hand(NamedTuple):
     fingertip_radius: jax.Array
     palm_planes: Any = np.zeros((0, 1, 4))
     roles: FingerRoles = FingerRoles()
+    info: HandInfo = HandInfo()
 
     @property
     def num_fingers(self) -> int:
@@ -192,6 +242,7 @@ def make_hand(
     palm_planes=None,
     roles: FingerRoles | None = None,
     dtype=jnp.float32,
+    info: HandInfo | None = None,
 ) -> Hand:
     """Build and validate a :class:`Hand` from array-likes (general constructor).
 
@@ -275,6 +326,7 @@ def make_hand(
         fingertip_radius=cast(fr),
         palm_planes=cast(palm),
         roles=roles,
+        info=HandInfo() if info is None else info,
     )
 
 
@@ -394,6 +446,11 @@ def salisbury_hand(
         fingertip_radius=fingertip_radius,
         palm_planes=PALM_BELOW_Z0,
         roles=FingerRoles(thumb=2, fingers=(0, 1)),
+        info=HandInfo(name="salisbury",
+                      joint_names=tuple(tuple(f"{finger}_{joint}" for joint in
+                                              ("yaw", "proximal", "distal"))
+                                        for finger in ("finger1", "finger2", "thumb")),
+                      fingertip_names=("finger1_tip", "finger2_tip", "thumb_tip")),
     )
 
 

@@ -84,6 +84,10 @@ class ObjectGeometry(NamedTuple):
         vertices: ``[V, 3]`` surface vertices, for drawing.
         faces: polygons as vertex-index lists, counter-clockwise seen from outside.
         label: a one-line description (``"box 1 x 1 x 6 in"``).
+        pieces: convex pieces for physics, each ``[V, 3]`` vertices (hand frame, in); empty
+            for a primitive, which physics builds from ``kind`` and ``dims``.
+        volume: the solid's volume, in^3 (physics gives it a mass from it).
+        source: how to rebuild it, for result.json (a mesh: ``file`` and ``scale``).
     """
 
     kind: str
@@ -93,6 +97,9 @@ class ObjectGeometry(NamedTuple):
     vertices: np.ndarray
     faces: list
     label: str
+    pieces: tuple = ()
+    volume: float | None = None
+    source: dict | None = None
 
 
 @runtime_checkable
@@ -203,7 +210,8 @@ class Box:
         faces = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4],
                  [1, 5, 7, 3]]
         label = "box " + " x ".join(f"{s:.3g}" for s in size) + " in"
-        return ObjectGeometry("box", pos, rot, {"size": size}, corners, faces, label)
+        return ObjectGeometry("box", pos, rot, {"size": size}, corners, faces, label,
+                              volume=float(np.prod(size)))
 
     # -- point queries
     def signed_distance(self, points: jax.Array) -> jax.Array:
