@@ -89,7 +89,7 @@ def test_a_missing_physics_package_is_one_line_naming_the_extra(monkeypatch, cap
 
     monkeypatch.setitem(sys.modules, "mujoco", None)  # "import mujoco" now fails
     monkeypatch.delitem(sys.modules, "jaxgrasp.physics", raising=False)
-    monkeypatch.delattr(jaxgrasp, "validate_grasp", raising=False)
+    monkeypatch.delitem(vars(jaxgrasp), "validate_grasp", raising=False)  # a cached lazy name
     with pytest.raises(ImportError, match=r"validate_grasp needs mujoco: pip install "
                                           r"'jaxgrasp\[physics\]'"):
         jaxgrasp.validate_grasp  # noqa: B018
