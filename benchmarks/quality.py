@@ -4,10 +4,12 @@
         [--random-boxes 16] [--generations 5000] [--population 400] [--processes N]
         [--presets long-vertical,long-horizontal,small] [--batch all|case] [--json FILE]
         [--max-penetration IN] [--sphere-radius IN] [--box-seed N] [--restarts K]
+        [--hand NAME_OR_MJCF] [--shapes sphere,cylinder,capsule,ellipsoid] [--meshes PATH ...]
     python -m benchmarks.quality --quick          # 2 seeds, 2 random boxes, 60 x 60: a minute
 
-For every objective and every case (the paper's presets and ``--random-boxes`` random boxes,
-drawn from the fixed numpy seed ``--box-seed``) it runs ``--seeds`` independent searches and
+For every objective and every case (the paper's presets, ``--random-boxes`` random boxes
+drawn from the fixed numpy seed ``--box-seed``, one case per ``--shapes`` primitive and one per
+``--meshes`` file) it runs ``--seeds`` independent searches and
 evaluates each search's best grasp:
 
 * feasible: every feasibility rule of the objective's :class:`~jaxgrasp.problem.GraspProblem`;
@@ -19,6 +21,10 @@ evaluates each search's best grasp:
   box centre as reference, torque scale = the box half-diagonal);
 * physics: the MuJoCo hold test (:func:`jaxgrasp.physics.validate_many`, default
   :class:`~jaxgrasp.physics.ValidationConfig`), all grasps of an objective in one pool call.
+
+Hands: ``--hand`` (default the Salisbury hand) searches every case with that hand; any other
+hand keeps each box's size and orientation and places it where the hand reaches
+(:func:`jaxgrasp.placement.place_object`), as ``python -m jaxgrasp.run --hand H`` does.
 
 Search ``s`` of a case uses ``jax.random.key(s)``, so each grasp is the one
 ``python -m jaxgrasp.run --preset P --objective O --seed s --generations G --population N``
@@ -297,14 +303,43 @@ def _persistent_cache():
 
 # --------------------------------------------------------------------------- the benchmark
 def _config(objective, case, settings):
+    """The CLI config of one case: a box case's size, orientation and (for the Salisbury hand)
+    position, or a shape/mesh case's flags; any other hand places the object where it
+    reaches."""
     from jaxgrasp.config import PRESETS
 
+    flags = dict(case.get("flags", {}))
+    if "size" in case:
+        flags.update(size=tuple(case["size"]), euler=tuple(case["euler"]))
+    if "position" in case and settings["hand"] == "salisbury":
+        flags["position"] = tuple(case["position"])
     return common.grasp_config(
-        objective=objective, size=tuple(case["size"]), position=tuple(case["position"]),
-        euler=tuple(case["euler"]), preset=case["name"] if case["name"] in PRESETS else None,
+        objective=objective, hand=settings["hand"],
+        preset=case["name"] if case["name"] in PRESETS else None,
         sphere_radius=settings["sphere_radius"], max_penetration=settings["max_penetration"],
         search=dict(generations=settings["generations"], population=settings["population"],
-                    seed=0))
+                    seed=0), **flags)
+
+
+def shape_cases(kinds) -> list[dict]:
+    """One case per primitive kind, with the dimensions of
+    :data:`benchmarks.fitness_cases.OBJECT_FLAGS` (in)."""
+    from benchmarks.fitness_cases import OBJECT_FLAGS
+
+    return [dict(name=k, flags=dict(OBJECT_FLAGS[k])) for k in kinds]
+
+
+def mesh_cases(paths) -> list[dict]:
+    """One case per mesh file (a folder: its OBJ, STL and PLY files, sorted), in metres."""
+    files = []
+    for p in paths:
+        if os.path.isdir(p):
+            files += sorted(os.path.join(p, f) for f in os.listdir(p)
+                            if f.lower().endswith((".obj", ".stl", ".ply")))
+        else:
+            files.append(p)
+    return [dict(name=os.path.splitext(os.path.basename(f))[0], flags=dict(object="mesh", mesh=f))
+            for f in files]
 
 
 def _evaluator(problem):
@@ -338,16 +373,30 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     import jax.numpy as jnp
 
     from jaxgrasp.evolve import run_batch
-    from jaxgrasp.objects import Box, stack_boxes
+    from jaxgrasp.objects import Box
     from jaxgrasp.physics import validate_many
+
+    stack_boxes = lambda objs: jax.tree.map(lambda *xs: jnp.stack(xs), *objs)
     from jaxgrasp.search import pick_held, restart_keys
 
     seeds, gens, k = settings["seeds"], settings["generations"], settings["restarts"]
     cfgs = [_config(objective, c, settings) for c in cases]
+    built = [common.grasp_setup(c) for c in cfgs]
+    objects = [b[2] for b in built]
+    if len({type(o) for o in objects}) != 1 or any(
+            jax.tree.structure(o) != jax.tree.structure(objects[0])
+            or any(np.shape(a) != np.shape(b) for a, b in zip(jax.tree.leaves(o),
+                                                               jax.tree.leaves(objects[0])))
+            for o in objects):
+        raise ValueError("the cases of one run_objective call must be objects of one kind "
+                         "and shape (see run_cases)")
+    problem = built[0][1]
     # the search depends on objective + settings only (and on whether every box is thick)
-    thick = all(min(c.size) / 2.0 >= c.sphere_radius for c in cfgs)
+    radius = float(np.max(np.asarray(problem.params.sphere_radius)))
+    thick = (isinstance(objects[0], Box)
+             and all(min(np.asarray(o.size)) / 2.0 >= radius for o in objects))
     _, problem, _, search = common.grasp_setup(cfgs[0], thick_box=thick)
-    boxes = [Box(size=c.size, position=c.position, rotation=c.rotation()) for c in cfgs]
+    boxes = objects
     # [seeds * k]: seed-major, then the k restarts of a seed (k = 1: jax.random.key(seed))
     seed_keys = jnp.concatenate([restart_keys(jax.random.key(s), k) for s in range(seeds)])
 
@@ -440,9 +489,32 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             physics_success=bool(res.success), physics=res.to_dict(),
             wall_per_search_s=float(per_search[i]), **extra))
     return dict(objective=objective, weights=dict(problem.weights),
-                sphere_radius=cfgs[0].sphere_radius, max_penetration=cfgs[0].max_penetration,
+                hand=problem.hand.info.name,
+                sphere_radius=np.asarray(problem.params.sphere_radius, float).tolist(),
+                max_penetration=cfgs[0].max_penetration,
                 grasps=grasps,
                 calls=call_info, eval_wall_s=eval_wall, physics_wall_s=phys_wall)
+
+
+def run_cases(objective: str, cases: list[dict], settings: dict, log) -> dict:
+    """:func:`run_objective` over cases of several object kinds: one call per group of cases
+    whose objects batch together (every box in one; each other kind, and each mesh, in its
+    own), the results merged in the order of the groups."""
+    groups: dict[tuple, list[dict]] = {}
+    for c in cases:
+        flags = c.get("flags", {})
+        groups.setdefault((flags.get("object", "box"), flags.get("mesh")), []).append(c)
+    merged = None
+    for group in groups.values():
+        r = run_objective(objective, group, settings, log)
+        if merged is None:
+            merged = r
+            continue
+        merged["grasps"] += r["grasps"]
+        merged["calls"] += r["calls"]
+        merged["eval_wall_s"] += r["eval_wall_s"]
+        merged["physics_wall_s"] += r["physics_wall_s"]
+    return merged
 
 
 # --------------------------------------------------------------------------- CLI
@@ -454,6 +526,14 @@ def parser() -> argparse.ArgumentParser:
                    help="comma-separated objectives (default paper,paper+epsilon)")
     p.add_argument("--presets", default=",".join(PRESET_NAMES),
                    help="comma-separated presets ('' for none; default all three)")
+    p.add_argument("--hand", default="salisbury",
+                   help="the hand (a name or an MJCF file; default salisbury); any other hand "
+                   "places each object where it reaches, keeping its size and orientation")
+    p.add_argument("--shapes", default="",
+                   help="comma-separated primitive kinds to add as cases (sphere, cylinder, "
+                   "capsule, ellipsoid)")
+    p.add_argument("--meshes", nargs="*", default=[], metavar="PATH",
+                   help="mesh files or folders of meshes (metres) to add as cases")
     p.add_argument("--seeds", type=int, help="searches per case (default 16; quick 2)")
     p.add_argument("--random-boxes", type=int, help="random boxes (default 16; quick 2)")
     p.add_argument("--box-seed", type=int, default=BOX_SEED,
@@ -484,6 +564,7 @@ def _settings(args) -> dict:
     base = QUICK if args.quick else FULL
     s = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in base.items()}
     s.update(processes=max(1, args.processes), batch=args.batch, box_seed=args.box_seed,
+             hand=args.hand,
              restarts=args.restarts,
              quick=bool(args.quick), max_penetration=args.max_penetration,
              sphere_radius=args.sphere_radius)
@@ -511,7 +592,15 @@ def main(argv=None) -> int:
     if settings["random_boxes"] < 0:
         print("benchmarks.quality: error: --random-boxes must be >= 0", file=sys.stderr)
         return 2
-    cases = preset_cases(presets) + random_boxes(settings["random_boxes"], settings["box_seed"])
+    shapes = [k.strip() for k in args.shapes.split(",") if k.strip()]
+    from benchmarks.fitness_cases import OBJECT_FLAGS
+
+    if any(k not in OBJECT_FLAGS or k == "box" for k in shapes):
+        print(f"benchmarks.quality: error: unknown shape in {shapes}; shapes: "
+              f"{', '.join(k for k in OBJECT_FLAGS if k != 'box')}", file=sys.stderr)
+        return 2
+    cases = (preset_cases(presets) + random_boxes(settings["random_boxes"], settings["box_seed"])
+             + shape_cases(shapes) + mesh_cases(args.meshes))
     if not cases:
         print("benchmarks.quality: error: no cases (no presets and no random boxes)",
               file=sys.stderr)
@@ -527,8 +616,8 @@ def main(argv=None) -> int:
     try:
         with cache:
             for o in objectives:
-                results[o] = run_objective(o, cases, settings, log)
-    except ConfigError as e:
+                results[o] = run_cases(o, cases, settings, log)
+    except (ConfigError, ValueError) as e:
         print(f"benchmarks.quality: error: {e}", file=sys.stderr)
         return 2
 
@@ -580,9 +669,12 @@ def main(argv=None) -> int:
 
 
 def result_settings(objectives: list[str], settings: dict) -> list[str]:
-    """The setting part of the default result file's name: the objectives unless they are the
-    default ones, ``r<K>`` for ``K > 1`` restarts, ``quick`` for ``--quick``."""
-    out = [] if tuple(objectives) == DEFAULT_OBJECTIVES else list(objectives)
+    """The setting part of the default result file's name: the hand unless it is the Salisbury
+    hand, the objectives unless they are the default ones, ``r<K>`` for ``K > 1`` restarts,
+    ``quick`` for ``--quick``."""
+    hand = os.path.splitext(os.path.basename(settings.get("hand", "salisbury")))[0]
+    out = [] if hand == "salisbury" else [hand]
+    out += [] if tuple(objectives) == DEFAULT_OBJECTIVES else list(objectives)
     if settings["restarts"] > 1:
         out.append(f"r{settings['restarts']}")
     if settings["quick"]:

@@ -68,11 +68,20 @@ class RunConfig:
     """One CLI run: the object, the fitness, the GA settings (``search``) and the run's."""
 
     preset: str = "long-vertical"
-    hand: str = "salisbury"
-    size: tuple = (1.0, 1.0, 6.0)
-    position: tuple = (0.0, 0.0, 3.75)
+    hand: str = "salisbury"  # a name of jaxgrasp.hands.HANDS or an MJCF file
+    fingertips: tuple | None = None  # the fingertips searched (model names); None: every finger
+    object: str = "box"  # one of OBJECT_KINDS
+    size: tuple = (1.0, 1.0, 6.0)  # box: full side lengths; ellipsoid: full axis lengths, in
+    radius: float | None = None  # sphere, cylinder, capsule, in
+    height: float | None = None  # cylinder, capsule: length of the straight part, in
+    mesh: str | None = None  # mesh file (OBJ, STL, PLY; metres)
+    scale: float = 1.0  # mesh scale factor
+    # the object's centre (a mesh: its bounding-box centre), hand frame, in; None: placed
+    # where the hand reaches (jaxgrasp.placement.place_object)
+    position: tuple | None = (0.0, 0.0, 3.75)
     euler: tuple = (0.0, 0.0, 0.0)
-    sphere_radius: float = 0.375  # = the fingertip radius: a touching sphere is a touching finger
+    # None: each fingertip's own radius (a touching sphere is a touching finger)
+    sphere_radius: float | None = None
     max_penetration: float = 0.05
     objective: str = "paper"  # the base weights: one of OBJECTIVES
     weights: Mapping[str, float] | None = None  # overrides of single weights, name -> value
@@ -103,7 +112,9 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
              if f.name not in ("search",) + _RUN_KEYS}
-        d.update(size=list(self.size), position=list(self.position), euler=list(self.euler),
+        d.update(size=list(self.size), euler=list(self.euler),
+                 position=None if self.position is None else list(self.position),
+                 fingertips=None if self.fingertips is None else list(self.fingertips),
                  weights=None if self.weights is None else dict(self.weights),
                  search=self.search_table())
         return d
@@ -115,8 +126,8 @@ class RunConfig:
         unknown = set(table) - set(SEARCH_KEYS)
         if unknown:
             raise ConfigError(f"unknown search setting {sorted(unknown)[0]!r}")
-        for k in ("size", "position", "euler"):
-            if k in d:
+        for k in ("size", "position", "euler", "fingertips"):
+            if d.get(k) is not None:
                 d[k] = tuple(d[k])
         ga = {k: table[k] for k in _GA_KEYS if k in table}
         if "population" in table:
@@ -152,33 +163,86 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: The object kinds of ``--object`` and their dimension settings.
+OBJECT_KINDS: dict[str, tuple[str, ...]] = {
+    "box": ("size",), "sphere": ("radius",), "cylinder": ("radius", "height"),
+    "capsule": ("radius", "height"), "ellipsoid": ("size",), "mesh": ("mesh", "scale"),
+}
+
+
+def make_hand(cfg: RunConfig):
+    """The :class:`~jaxgrasp.hands.Hand` of ``cfg.hand`` (a name or an MJCF file) with
+    ``cfg.fingertips``; ConfigError on any problem with the model."""
+    from jaxgrasp.hands import get_hand
+
+    try:
+        return get_hand(cfg.hand, fingertips=cfg.fingertips)
+    except (ValueError, OSError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def make_object(cfg: RunConfig, hand=None):
+    """The object of ``cfg`` (kind, dimensions, pose); without a position it is placed where
+    ``hand`` reaches (:func:`jaxgrasp.placement.place_object`). ConfigError on bad input."""
+    from jaxgrasp.object_kinds import make_object as factory
+    from jaxgrasp.placement import place_object
+
+    dims = {"box": dict(size=cfg.size), "ellipsoid": dict(radii=tuple(v / 2 for v in cfg.size)),
+            "sphere": dict(radius=cfg.radius),
+            "cylinder": dict(radius=cfg.radius, height=cfg.height),
+            "capsule": dict(radius=cfg.radius, height=cfg.height),
+            "mesh": dict(path=cfg.mesh, scale=cfg.scale)}[cfg.object]
+    rotation = cfg.rotation()
+    try:
+        obj = factory(cfg.object, **dims, rotation=rotation, centered=True)
+        if cfg.position is not None:
+            return factory(cfg.object, **dims, rotation=rotation, centered=True,
+                           position=cfg.position)
+        verts = np.asarray(obj.geometry().vertices, np.float64)
+        position = place_object(hand, verts)
+        return factory(cfg.object, **dims, rotation=rotation, centered=True,
+                       position=tuple(float(v) for v in position))
+    except (ValueError, OSError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def fitness_params(cfg: RunConfig, hand):
+    """The :class:`~jaxgrasp.fitness.FitnessParams` of ``cfg``: its sphere radius (default each
+    fingertip's radius: one number when they are all equal) and penetration limit, in."""
+    import jax.numpy as jnp
+
+    from jaxgrasp.fitness import FitnessParams
+    from jaxgrasp.hands import fingertip_radii
+
+    if cfg.sphere_radius is not None:
+        radius = jnp.float32(cfg.sphere_radius)
+    else:
+        tips = np.asarray(fingertip_radii(hand), np.float32)
+        radius = jnp.float32(tips[0]) if np.all(tips == tips[0]) else jnp.asarray(tips)
+    return FitnessParams(sphere_radius=radius, max_penetration=jnp.float32(cfg.max_penetration))
+
+
 def build(cfg: RunConfig, thick_box: bool | None = None):
-    """``(problem, box, search)`` of a validated config: the
-    :class:`~jaxgrasp.problem.GraspProblem` of its hand, box, objective and weights, the box,
-    and ``problem.search`` with its GA settings (a :class:`~jaxgrasp.search.GraspSearch`).
+    """``(problem, obj, search)`` of a validated config: the
+    :class:`~jaxgrasp.problem.GraspProblem` of its hand, object, objective and weights, the
+    object, and ``problem.search`` with its GA settings (a :class:`~jaxgrasp.search.GraspSearch`).
 
     ``thick_box``: see :meth:`GraspProblem.search <jaxgrasp.problem.GraspProblem.search>`
     (default: whether the config's box is thick); pass False to search thinner boxes with the
     same ``search``.
     """
-    import jax.numpy as jnp
-
-    from jaxgrasp.fitness import FitnessParams
-    from jaxgrasp.hands import get_hand
-    from jaxgrasp.objects import Box
     from jaxgrasp.problem import GraspProblem
 
-    box = Box(size=cfg.size, position=cfg.position, rotation=cfg.rotation())
+    hand = make_hand(cfg)
+    obj = make_object(cfg, hand)
     try:
-        problem = GraspProblem(
-            get_hand(cfg.hand), box, objective=cfg.objective, weights=cfg.weights,
-            params=FitnessParams(sphere_radius=jnp.float32(cfg.sphere_radius),
-                                 max_penetration=jnp.float32(cfg.max_penetration)))
+        problem = GraspProblem(hand, obj, objective=cfg.objective, weights=cfg.weights,
+                               params=fitness_params(cfg, hand))
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None
     search = problem.search(cfg.generations, config=cfg.search,
                             mutation_scale_final=cfg.mutation_scale_final, thick_box=thick_box)
-    return problem, box, search
+    return problem, obj, search
 
 
 def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
@@ -195,19 +259,39 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
     import numpy as np
 
     import jaxgrasp
+    from jaxgrasp.hands import fingertip_radii, joint_mapping
+    from jaxgrasp.object_kinds import describe_object
     from jaxgrasp.search import best_restart, pick_held
+    from jaxgrasp.units import METRES_PER_INCH
 
-    r = problem.report(search.genome(state.best_genome))
+    q = search.genome(state.best_genome)
+    r = problem.report(q)
+    hand, info = problem.hand, problem.hand.info
     evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
+    tips = np.asarray(r["fingertips"], float)
+    radii = np.asarray(fingertip_radii(hand), float)
+    names = list(info.fingertip_names) or [f"fingertip{i}" for i in range(len(tips))]
+    obj = describe_object(problem.obj)
     result = {
         "jaxgrasp_version": jaxgrasp.__version__, "jax_version": jax.__version__,
-        "device": str(jax.devices()[0].device_kind), "preset": cfg.preset, "hand": cfg.hand,
-        **{k: r[k] for k in ("joint_angles", "fingertips", "distal_directions")},
-        "fingertip_radius": float(problem.hand.fingertip_radius),
-        "sphere_radius": cfg.sphere_radius, "max_penetration": cfg.max_penetration,
-        "object": {"type": "box", "size": list(cfg.size), "position": list(cfg.position),
-                   "euler_deg": list(cfg.euler),
-                   "rotation": np.asarray(cfg.rotation(), float).tolist()},
+        "device": str(jax.devices()[0].device_kind), "preset": cfg.preset,
+        "unit": "inch", "angle_unit": "rad",
+        "hand": {"name": info.name, "spec": cfg.hand, "model_file": info.model_path,
+                 "root_body": info.root_body, "fingertips": names,
+                 "fingertip_selection": None if cfg.fingertips is None else list(cfg.fingertips)},
+        "joint_angles": r["joint_angles"], "joints": joint_mapping(hand, q),
+        "fingertips": {n: p.tolist() for n, p in zip(names, tips)},
+        "distal_directions": r["distal_directions"],
+        "fingertip_radius": float(radii[0]) if np.all(radii == radii[0]) else radii.tolist(),
+        "sphere_radius": np.asarray(problem.params.sphere_radius, float).tolist(),
+        "max_penetration": cfg.max_penetration,
+        "object": dict(obj, euler_deg=list(cfg.euler)),
+        # the object's pose in the frame of the hand's root body, in the model's unit (metres),
+        # so that the grasp can be set up in MuJoCo from the model file alone
+        "object_in_root_body": {"body": info.root_body, "unit": "m",
+                                "position": (np.asarray(obj["position"], float)
+                                             * METRES_PER_INCH).tolist(),
+                                "rotation": obj["rotation"]},
         **{k: r[k] for k in ("fitness", "components", "weights")},
         "feasible": r["feasible"] and bool(state.best_feasible),
         "rules": r["rules"], "quality": r["quality"],
@@ -294,7 +378,9 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
 
     _choice("preset", cfg.preset, list(PRESETS))
     _choice("objective", cfg.objective, list(OBJECTIVES))
-    _choice("hand", cfg.hand, sorted(HANDS))
+    if not isinstance(cfg.hand, str) or not (cfg.hand in HANDS or cfg.hand.endswith(".xml")):
+        raise ConfigError(f"hand must be one of {', '.join(sorted(HANDS))} or an MJCF file "
+                          f"(.xml); got {cfg.hand!r}")
     s = cfg.search
     population = _number("population", s.population_size, integer=True, low=2)
     search = dataclasses.replace(
@@ -328,24 +414,47 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
                     f"unknown weight name {k!r}; valid names: {', '.join(sorted(valid_weights))}")
             weights[k] = _number(f"weight {k}", v)
     from jaxgrasp.fitness import FitnessParams
+    from jaxgrasp.hands import fingertip_radii
 
-    radius = _number("sphere_radius", cfg.sphere_radius, positive=True)
     depth = _number("max_penetration", cfg.max_penetration, nonneg=True)
-    tip = float(HANDS[cfg.hand]().fingertip_radius)
+    radius = (None if cfg.sphere_radius is None
+              else _number("sphere_radius", cfg.sphere_radius, positive=True))
+    if cfg.fingertips is not None and (not isinstance(cfg.fingertips, (list, tuple))
+                                       or not all(isinstance(f, str) for f in cfg.fingertips)):
+        raise ConfigError(f"fingertips must be a list of names, got {cfg.fingertips!r}")
+    hand = make_hand(cfg)
+    tip = float(np.max(np.asarray(fingertip_radii(hand))))
     reach = float(FitnessParams().contact_depth)
-    if radius + depth <= tip + reach:
+    if radius is not None and radius + depth <= tip + reach:
         raise ConfigError(
             f"sphere_radius + max_penetration = {radius + depth:g} in must exceed the fingertip "
             f"radius + contact depth = {tip + reach:g} in, or no feasible grasp touches")
+    kind = _choice("object", cfg.object, list(OBJECT_KINDS))
+    dims = {}
+    if kind in ("box", "ellipsoid"):
+        dims["size"] = _triple("size", cfg.size, positive=True)
+    if kind in ("sphere", "cylinder", "capsule"):
+        if cfg.radius is None:
+            raise ConfigError(f"a {kind} needs its radius (--radius, in)")
+        dims["radius"] = _number("radius", cfg.radius, positive=True)
+    if kind in ("cylinder", "capsule"):
+        if cfg.height is None:
+            raise ConfigError(f"a {kind} needs its height (--height, in)")
+        dims["height"] = _number("height", cfg.height, positive=(kind == "cylinder"),
+                                 nonneg=True)
+    if kind == "mesh":
+        if not cfg.mesh or not isinstance(cfg.mesh, str):
+            raise ConfigError("a mesh object needs its file (--mesh PATH)")
+        dims["scale"] = _number("scale", cfg.scale, positive=True)
     return dataclasses.replace(
-        cfg, size=_triple("size", cfg.size, positive=True),
-        position=_triple("position", cfg.position), euler=_triple("euler", cfg.euler),
-        sphere_radius=_number("sphere_radius", cfg.sphere_radius, positive=True),
-        max_penetration=_number("max_penetration", cfg.max_penetration, nonneg=True),
+        cfg, **dims, position=None if cfg.position is None else _triple("position", cfg.position),
+        euler=_triple("euler", cfg.euler), sphere_radius=radius, max_penetration=depth,
+        fingertips=None if cfg.fingertips is None else tuple(cfg.fingertips),
         weights=weights, search=search, **run)
 
 
-_SECTIONS = {"object": {"size", "position", "euler"},
+_SECTIONS = {"object": {"type", "size", "radius", "height", "mesh", "scale", "position",
+                        "euler"},
              "fitness": {"sphere_radius", "max_penetration"}}
 
 
@@ -363,7 +472,7 @@ def load_toml(path) -> dict:
     out: dict[str, Any] = {}
     search_fields = set(SEARCH_KEYS)
     for key, value in data.items():
-        if key in ("preset", "hand", "objective"):
+        if key in ("preset", "hand", "objective", "fingertips"):
             out[key] = value
         elif key in _SECTIONS:
             if not isinstance(value, dict):
@@ -372,7 +481,7 @@ def load_toml(path) -> dict:
                 if k not in _SECTIONS[key]:
                     raise ConfigError(f"{path}: unknown key {k!r} in [{key}]; "
                                       f"valid keys: {', '.join(sorted(_SECTIONS[key]))}")
-                out[k] = v
+                out["object" if k == "type" else k] = v
         elif key == "weights":
             if not isinstance(value, dict):
                 raise ConfigError(f"{path}: [weights] must be a table of name = number")
@@ -387,7 +496,7 @@ def load_toml(path) -> dict:
             out["search"] = dict(value)
         else:
             raise ConfigError(f"{path}: unknown key {key!r}; valid top-level keys: preset, hand, "
-                              "object, fitness, weights, search")
+                              "fingertips, objective, object, fitness, weights, search")
     return out
 
 
@@ -410,6 +519,12 @@ def resolve(preset: str | None = None, toml: Mapping | None = None,
     search.update(flag_search)
     values.update({k: v for k, v in toml.items() if k != "preset"})
     values.update(flags)
+    if "position" not in flags and "position" not in toml and (
+            values.get("hand", "salisbury") != "salisbury"
+            or values.get("object", "box") != "box"):
+        # the presets' positions are the Salisbury hand's, for their boxes: any other hand or
+        # object is placed where the hand reaches
+        values["position"] = None
     try:
         cfg = RunConfig.from_dict(dict(values, search=search))
     except TypeError as e:  # an unknown top-level setting

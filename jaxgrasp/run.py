@@ -1,4 +1,4 @@
-"""``python -m jaxgrasp.run``: evolve a grasp of a box, print a summary, write the results.
+"""``python -m jaxgrasp.run``: evolve a grasp of an object, print a summary, write the results.
 
 With no arguments it runs the paper's Example 1 (a long box standing upright in the hand) at
 the paper's parameters (population 400, 5000 generations). See ``--help`` and the README.
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
-import json
 import os
 import signal
 import sys
@@ -24,6 +23,7 @@ import time
 from jaxgrasp import config
 from jaxgrasp.config import PRESETS, ConfigError, RunConfig
 from jaxgrasp.objectives import OBJECTIVES
+from jaxgrasp.outputs import load_checkpoint, save_checkpoint, summary, write_outputs
 
 INTERRUPT_DIR = "jaxgrasp-interrupted"
 
@@ -35,16 +35,25 @@ class _Parser(argparse.ArgumentParser):
 
 def parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m jaxgrasp.run",
-                description="Evolve a grasp of a box for a multi-fingered hand (inches, degrees).")
+                description="Evolve a grasp of an object for a multi-fingered hand "
+                "(inches, degrees).")
     add = p.add_argument
     add("--preset", help=f"{', '.join(PRESETS)} (default long-vertical, the paper's Example 1)")
     add("--config", metavar="FILE", help="TOML settings file; flags override it")
-    add("--hand", help="hand name (default salisbury)")
-    add("--size", nargs=3, type=float, metavar=("LX", "LY", "LZ"), help="box side lengths, in")
-    add("--position", nargs=3, type=float, metavar=("X", "Y", "Z"),
-        help="box centre in the hand frame, in")
+    add("--hand", help="salisbury (default), shadow, or an MJCF file (.xml)")
+    add("--fingertips", nargs="+", metavar="NAME", help="the fingertips to use (geom, site or "
+        "body names of the model; default every finger)")
+    add("--object", help="box (default), sphere, cylinder, capsule, ellipsoid or mesh")
+    add("--size", nargs=3, type=float, metavar=("LX", "LY", "LZ"),
+        help="box side lengths or ellipsoid axis lengths, in")
+    add("--radius", type=float, help="sphere, cylinder or capsule radius, in")
+    add("--height", type=float, help="cylinder or capsule length (straight part), in")
+    add("--mesh", metavar="PATH", help="mesh file (OBJ, STL, PLY; in metres)")
+    add("--scale", type=float, help="mesh scale factor (default 1)")
+    add("--position", nargs=3, type=float, metavar=("X", "Y", "Z"), help="object centre in the "
+        "hand frame, in (default: the preset's; other hands and objects: where the hand reaches)")
     add("--euler", nargs=3, type=float, metavar=("RX", "RY", "RZ"),
-        help="box orientation, XYZ Euler angles in degrees")
+        help="object orientation, XYZ Euler angles in degrees")
     add("--population", type=int, help="population size (default 400)")
     add("--generations", type=int, help="generations (default 5000)")
     add("--seed", type=int, help="random seed (default 0)")
@@ -54,7 +63,8 @@ def parser() -> argparse.ArgumentParser:
         "the best that holds in the MuJoCo hold test (needs --restarts K > 1 and mujoco)")
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
-    add("--sphere-radius", type=float, help="virtual-sphere radius, in (default 0.375)")
+    add("--sphere-radius", type=float,
+        help="virtual-sphere radius, in (default each fingertip's radius)")
     add("--max-penetration", type=float, help="largest fingertip penetration, in (default 0.05)")
     add("--chunk", type=int, help="generations per progress/checkpoint step (250)")
     add("--out", metavar="DIR", help="write the results (result.json, history, pictures) here")
@@ -90,6 +100,8 @@ def config_from_args(args) -> RunConfig:
             raise ConfigError(f"--weights {name}: {value!r} is not a number") from None
     triple = lambda v: tuple(v) if v else None
     flags = dict(preset=args.preset, hand=args.hand, objective=args.objective,
+                 fingertips=triple(args.fingertips), object=args.object, radius=args.radius,
+                 height=args.height, mesh=args.mesh, scale=args.scale,
                  size=triple(args.size), position=triple(args.position),
                  euler=triple(args.euler), sphere_radius=args.sphere_radius,
                  max_penetration=args.max_penetration, weights=weights or None,
@@ -97,50 +109,6 @@ def config_from_args(args) -> RunConfig:
                              seed=args.seed, chunk=args.chunk, restarts=args.restarts,
                              pick=args.pick))
     return config.resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
-
-
-def _atomic_write(path: str, text: str):
-    with open(path + ".tmp", "w", newline="") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
-
-
-def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: float):
-    import numpy as np
-
-    from jaxgrasp.evolve import save_state
-
-    os.makedirs(directory, exist_ok=True)
-    save_state(os.path.join(directory, "checkpoint.npz"), state)
-    tmp = os.path.join(directory, "history.npz.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **{k: np.asarray(v) for k, v in history.items()}, wall=wall)
-    os.replace(tmp, os.path.join(directory, "history.npz"))
-    _atomic_write(os.path.join(directory, "run_config.json"), json.dumps(cfg.to_dict(), indent=2))
-
-
-def load_checkpoint(directory: str):
-    """``(cfg, state, history, wall seconds)`` of a run saved by :func:`save_checkpoint`."""
-    import numpy as np
-
-    from jaxgrasp.evolve import load_state
-
-    try:
-        with open(os.path.join(directory, "run_config.json")) as f:
-            cfg = RunConfig.from_dict(json.load(f))
-        state = load_state(os.path.join(directory, "checkpoint.npz"))
-        with np.load(os.path.join(directory, "history.npz")) as h:
-            history = {k: list(h[k]) for k in ("best", "mean", "feasible_fraction")}
-            wall = float(h["wall"])
-    except FileNotFoundError as e:
-        raise ConfigError(f"--resume {directory}: no checkpoint there ({e.filename})") from None
-    except (ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
-        raise ConfigError(f"--resume {directory}: unreadable checkpoint ({e})") from None
-    k = cfg.restarts
-    if (state.population.ndim == 3) != (k > 1) or (k > 1 and state.population.shape[0] != k):
-        raise ConfigError(f"--resume {directory}: unreadable checkpoint (its state does not hold "
-                          f"the {k} restart(s) of run_config.json)")
-    return cfg, state, history, wall
 
 
 class _StopOnInterrupt:
@@ -208,70 +176,6 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
     if progress:
         sys.stderr.write("\n")
     return state, history, wall_before + time.perf_counter() - t0, interrupted or stop.requested
-
-
-def _weighted(result: dict) -> dict:  # the terms that carry weight: summary and picture
-    return {k: v for k, v in result["components"].items() if result["weights"].get(k)}
-
-
-def summary(result: dict) -> str:
-    """The printed summary: the fitness, the terms that carry weight, the quality block."""
-    lines = [f"jaxgrasp {result['jaxgrasp_version']}: {result['preset']} "
-             f"(box {' x '.join(f'{v:g}' for v in result['object']['size'])} in), "
-             f"population {result['population']}, {result['generations']} generations, "
-             f"seed {result['seed']}",
-             f"  fitness   {result['fitness']:.4f}   feasible: {result['feasible']}"]
-    weighted = _weighted(result)
-    width = max([16] + [len(name) for name in weighted])
-    for name, value in weighted.items():
-        lines.append(f"  {name:<{width}} {value:10.4f}   x weight {result['weights'][name]:g}")
-    qual = result.get("quality")
-    if qual:
-        lines.append(f"  quality: Q1 {qual['epsilon']:.4f}, force closure "
-                     f"{'yes' if qual['force_closure'] else 'no'}, "
-                     f"{qual['fingers_touching']:g} fingertips touching")
-    if result.get("restarts"):
-        fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
-        lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "
-                     f"(best fitness per restart: {fits})")
-    if result.get("pick") == "physics":
-        held = " ".join("held" if h else "failed" for h in result["restart_physics_success"])
-        lines.append(f"  pick physics: restart {result['best_restart']} is the best that holds "
-                     f"in the MuJoCo hold test (restarts: {held})"
-                     if any(result["restart_physics_success"]) else
-                     "  pick physics: no restart holds in the MuJoCo hold test; reporting the "
-                     "best fitness")
-    eps = result["evaluations_per_s"]
-    if eps:
-        lines.append(f"  wall time {result['wall_time_s']:.2f} s (compilation included), "
-                     f"{result['evaluations']} evaluations ({eps / 1e6:.2f} M/s)")
-    if result.get("validation"):
-        v = result["validation"]
-        lines.append(f"  physics: {'HELD' if v['success'] else 'FAILED'} "
-                     f"({sum(d['passed'] for d in v['directions'].values())}/6 directions, "
-                     f"{v['fingers_in_contact']} fingers in contact, max penetration "
-                     f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm)")
-    return "\n".join(lines)
-
-
-def write_outputs(directory: str, result: dict, history: dict, problem, q, plots: bool = True):
-    """result.json, history.csv and (``plots``) grasp.png and convergence.png of genome ``q``."""
-    os.makedirs(directory, exist_ok=True)
-    _atomic_write(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
-    rows = zip(history["best"], history["mean"], history["feasible_fraction"])
-    lines = ["generation,best,mean,feasible_fraction"] + [
-        f"{i},{','.join(f'{v:.7g}' for v in row)}" for i, row in enumerate(rows, 1)]
-    _atomic_write(os.path.join(directory, "history.csv"),  # the csv module's line ends
-                  "".join(line + "\r\n" for line in lines))
-    if plots:
-        from jaxgrasp import viz
-
-        title = (f"{result['preset']}: fitness {result['fitness']:.3f}"
-                 f"{'' if result['feasible'] else ' (INFEASIBLE)'}")
-        viz.plot_grasp(problem.hand, q, problem.obj, result["sphere_radius"], title=title,
-                       components=_weighted(result),
-                       path=os.path.join(directory, "grasp.png"))
-        viz.plot_convergence(history, path=os.path.join(directory, "convergence.png"))
 
 
 def main(argv=None) -> int:

@@ -55,7 +55,12 @@ def test_outputs_are_complete(small_run):
                 "wall_time_s", "jaxgrasp_version"):
         assert key in r, key
     assert np.asarray(r["joint_angles"]).shape == (3, 3)
-    assert np.asarray(r["fingertips"]).shape == (3, 3)
+    assert list(r["fingertips"]) == r["hand"]["fingertips"]
+    assert np.asarray(list(r["fingertips"].values())).shape == (3, 3)
+    assert r["unit"] == "inch" and r["hand"]["name"] == "salisbury"
+    assert set(r["joints"]) == {f"{f}_{j}" for f in ("finger1", "finger2", "thumb")
+                                for j in ("yaw", "proximal", "distal")}
+    assert r["joints"]["thumb_distal"] == r["joint_angles"][2][2]
     np.testing.assert_allclose(np.linalg.norm(r["distal_directions"], axis=1), 1.0, atol=1e-5)
     assert r["object"]["type"] == "box" and np.asarray(r["object"]["rotation"]).shape == (3, 3)
     total = sum(r["weights"].get(k, 0.0) * v for k, v in r["components"].items())

@@ -1,0 +1,102 @@
+"""Evaluations per second of the paper's fitness for each hand and each object kind, side by
+side in one process, with the ratio to the Salisbury hand on the paper's box.
+
+    python -m benchmarks.fitness_cases [--population 4000] [--hands salisbury shadow PATH.xml]
+        [--objects box sphere cylinder capsule ellipsoid mesh] [--mesh PATH] [--json FILE]
+
+Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.run --hand H
+--object K``: the paper's objective, every default rule, the object placed where the hand
+reaches), its fitness ``jit(vmap(problem.fitness))`` over ``--population`` random in-range
+genomes, the object an argument as in the search.  Per case: compile seconds, the median of
+``--repeats`` timed calls, evaluations per second, and the time per evaluation relative to
+the first case (the Salisbury hand on the box).  The speed targets: a Shadow-hand evaluation
+at most 3x a Salisbury one, every object within 3x of the box.
+
+Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewhere).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from benchmarks import common
+
+#: The dimensions of each object kind (in): about the size of the paper's small box.
+OBJECT_FLAGS = {
+    "box": dict(object="box", size=(1.0, 1.0, 6.0)),
+    "sphere": dict(object="sphere", radius=1.0),
+    "cylinder": dict(object="cylinder", radius=0.75, height=4.0),
+    "capsule": dict(object="capsule", radius=0.75, height=3.0),
+    "ellipsoid": dict(object="ellipsoid", size=(2.0, 1.5, 3.0)),
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.fitness_cases",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--population", type=int, default=4000, help="genomes per call")
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--hands", nargs="+", default=["salisbury", "shadow"],
+                   help="hand names or MJCF files (the first one's box is the baseline)")
+    p.add_argument("--objects", nargs="+", default=["box", "sphere", "cylinder", "capsule",
+                                                    "ellipsoid", "mesh"])
+    p.add_argument("--mesh", metavar="PATH", help="the mesh file of the 'mesh' case (metres)")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def measure(flags: dict, population: int, repeats: int, seed: int) -> dict:
+    """One case: the CLI's problem of ``flags``, its population fitness timed."""
+    import jax
+    import jax.numpy as jnp
+
+    cfg = common.grasp_config(**flags)
+    _, problem, obj, _ = common.grasp_setup(cfg)
+    lo, hi = np.asarray(problem.lower), np.asarray(problem.upper)
+    q = jnp.asarray((lo + np.random.default_rng(seed).random((population, *lo.shape))
+                     * (hi - lo)).astype(np.float32))
+    fn = jax.jit(lambda x, o: jax.vmap(problem.fitness, in_axes=(0, None))(x, o))
+    t0 = time.perf_counter()
+    compiled = fn.lower(q, obj).compile()
+    compile_s = time.perf_counter() - t0
+    res = common.time_repeats(lambda: jax.block_until_ready(compiled(q, obj)), repeats, 30.0)
+    value, feasible = res["result"]
+    return {"hand": problem.hand.info.name, "fingers": problem.hand.num_fingers,
+            "joints": problem.hand.num_joints, "object": obj.geometry().label,
+            "compile_s": compile_s, "median_s": res["median_s"], "times_s": res["times"],
+            "evaluations": population, "evals_per_s": population / res["median_s"],
+            "finite_fraction": float(np.mean(np.isfinite(np.asarray(value)))),
+            "feasible_fraction": float(np.mean(np.asarray(feasible)))}
+
+
+def main(argv=None) -> dict:
+    args = parse_args(argv)
+    rows = []
+    print(f"{'hand':<12} {'F x J':>6} {'object':<34} {'compile s':>9} {'evals/s':>11} "
+          f"{'x first':>8}")
+    for hand in args.hands:
+        for kind in args.objects:
+            if kind == "mesh" and not args.mesh:
+                continue
+            flags = dict(OBJECT_FLAGS.get(kind, {}), hand=hand)
+            if kind == "mesh":
+                flags.update(object="mesh", mesh=args.mesh)
+            row = measure(flags, args.population, args.repeats, args.seed)
+            row["case"] = f"{hand}/{kind}"
+            row["time_ratio_vs_first"] = (rows[0]["evals_per_s"] / row["evals_per_s"]
+                                          if rows else 1.0)
+            rows.append(row)
+            print(f"{row['hand']:<12} {row['fingers']:>2} x {row['joints']:<2} "
+                  f"{row['object'][:34]:<34} {row['compile_s']:9.2f} "
+                  f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f}", flush=True)
+    result = {"benchmark": "fitness-cases", "population": args.population,
+              "repeats": args.repeats, "rows": rows}
+    return common.finish(result, args.json or common.result_path("fitness-cases"))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""The files and the printed summary of a CLI run: result.json, history.csv, pictures and
+the checkpoint an interrupted run resumes from.
+
+Every file is written to a temporary name and renamed into place, so an interrupted run never
+leaves one half written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from jaxgrasp.config import ConfigError, RunConfig
+
+__all__ = ["load_checkpoint", "save_checkpoint", "summary", "write_outputs"]
+
+
+def _atomic_write(path: str, text: str):
+    with open(path + ".tmp", "w", newline="") as f:
+        f.write(text)
+    os.replace(path + ".tmp", path)
+
+
+def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: float):
+    import numpy as np
+
+    from jaxgrasp.evolve import save_state
+
+    os.makedirs(directory, exist_ok=True)
+    save_state(os.path.join(directory, "checkpoint.npz"), state)
+    tmp = os.path.join(directory, "history.npz.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in history.items()}, wall=wall)
+    os.replace(tmp, os.path.join(directory, "history.npz"))
+    _atomic_write(os.path.join(directory, "run_config.json"), json.dumps(cfg.to_dict(), indent=2))
+
+
+def load_checkpoint(directory: str):
+    """``(cfg, state, history, wall seconds)`` of a run saved by :func:`save_checkpoint`."""
+    import numpy as np
+
+    from jaxgrasp.evolve import load_state
+
+    try:
+        with open(os.path.join(directory, "run_config.json")) as f:
+            cfg = RunConfig.from_dict(json.load(f))
+        state = load_state(os.path.join(directory, "checkpoint.npz"))
+        with np.load(os.path.join(directory, "history.npz")) as h:
+            history = {k: list(h[k]) for k in ("best", "mean", "feasible_fraction")}
+            wall = float(h["wall"])
+    except FileNotFoundError as e:
+        raise ConfigError(f"--resume {directory}: no checkpoint there ({e.filename})") from None
+    except (ValueError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--resume {directory}: unreadable checkpoint ({e})") from None
+    k = cfg.restarts
+    if (state.population.ndim == 3) != (k > 1) or (k > 1 and state.population.shape[0] != k):
+        raise ConfigError(f"--resume {directory}: unreadable checkpoint (its state does not hold "
+                          f"the {k} restart(s) of run_config.json)")
+    return cfg, state, history, wall
+
+
+def _weighted(result: dict) -> dict:  # the terms that carry weight: summary and picture
+    return {k: v for k, v in result["components"].items() if result["weights"].get(k)}
+
+
+def summary(result: dict) -> str:
+    """The printed summary: the fitness, the terms that carry weight, the quality block."""
+    lines = [f"jaxgrasp {result['jaxgrasp_version']}: {result['preset']} "
+             f"({result['hand']['name']} hand, {result['object']['label']}), "
+             f"population {result['population']}, {result['generations']} generations, "
+             f"seed {result['seed']}",
+             f"  fitness   {result['fitness']:.4f}   feasible: {result['feasible']}"]
+    weighted = _weighted(result)
+    width = max([16] + [len(name) for name in weighted])
+    for name, value in weighted.items():
+        lines.append(f"  {name:<{width}} {value:10.4f}   x weight {result['weights'][name]:g}")
+    qual = result.get("quality")
+    if qual:
+        lines.append(f"  quality: Q1 {qual['epsilon']:.4f}, force closure "
+                     f"{'yes' if qual['force_closure'] else 'no'}, "
+                     f"{qual['fingers_touching']:g} fingertips touching")
+    if result.get("restarts"):
+        fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
+        lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "
+                     f"(best fitness per restart: {fits})")
+    if result.get("pick") == "physics":
+        held = " ".join("held" if h else "failed" for h in result["restart_physics_success"])
+        lines.append(f"  pick physics: restart {result['best_restart']} is the best that holds "
+                     f"in the MuJoCo hold test (restarts: {held})"
+                     if any(result["restart_physics_success"]) else
+                     "  pick physics: no restart holds in the MuJoCo hold test; reporting the "
+                     "best fitness")
+    eps = result["evaluations_per_s"]
+    if eps:
+        lines.append(f"  wall time {result['wall_time_s']:.2f} s (compilation included), "
+                     f"{result['evaluations']} evaluations ({eps / 1e6:.2f} M/s)")
+    if result.get("validation"):
+        v = result["validation"]
+        lines.append(f"  physics: {'HELD' if v['success'] else 'FAILED'} "
+                     f"({sum(d['passed'] for d in v['directions'].values())}/6 directions, "
+                     f"{v['fingers_in_contact']} fingers in contact, max penetration "
+                     f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm)")
+    return "\n".join(lines)
+
+
+def write_outputs(directory: str, result: dict, history: dict, problem, q, plots: bool = True):
+    """result.json, history.csv and (``plots``) grasp.png and convergence.png of genome ``q``."""
+    os.makedirs(directory, exist_ok=True)
+    _atomic_write(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
+    rows = zip(history["best"], history["mean"], history["feasible_fraction"])
+    lines = ["generation,best,mean,feasible_fraction"] + [
+        f"{i},{','.join(f'{v:.7g}' for v in row)}" for i, row in enumerate(rows, 1)]
+    _atomic_write(os.path.join(directory, "history.csv"),  # the csv module's line ends
+                  "".join(line + "\r\n" for line in lines))
+    if plots:
+        from jaxgrasp import viz
+
+        title = (f"{result['preset']}: fitness {result['fitness']:.3f}"
+                 f"{'' if result['feasible'] else ' (INFEASIBLE)'}")
+        viz.plot_grasp(problem.hand, q, problem.obj, result["sphere_radius"], title=title,
+                       components=_weighted(result),
+                       path=os.path.join(directory, "grasp.png"))
+        viz.plot_convergence(history, path=os.path.join(directory, "convergence.png"))
