@@ -621,11 +621,16 @@ class GeneticSearch:
         ``step``, ``run`` and ``compile_run`` called without ``args`` pass these. They travel
         as arguments of the compiled programs, not as constants folded into them, so a search
         with bound data and one given the same data per call run the same program.
+      init_transform: ``init_transform(u) -> genomes``: maps ``u [n, D]``, uniform draws on
+        ``[0, 1)`` (one per gene, in the flat order of ``ravel_pytree(lower)``), to ``[n, D]``
+        flat initial genomes within the bounds; default ``lower + u (upper - lower)``. Lets a
+        problem seed its initial population where good genomes are likely (jit-able; the
+        draws stay the engine's, so runs stay reproducible).
     """
 
     def __init__(self, fitness: Callable | None, lower: PyTree, upper: PyTree,
                  population_size: int = 400, maximize: bool = True,
-                 fitness_args: tuple = (), **config):
+                 fitness_args: tuple = (), init_transform: Callable | None = None, **config):
         self.config = SearchConfig(population_size=population_size, maximize=maximize, **config)
         self.config.validate()
         if jax.tree_util.tree_structure(lower) != jax.tree_util.tree_structure(upper):
@@ -643,6 +648,7 @@ class GeneticSearch:
             raise ValueError("every lower bound must be <= its upper bound")
         self.fitness = fitness
         self.fitness_args = tuple(fitness_args)
+        self.init_transform = init_transform
         self.lower, self.upper = lower, upper
         self._lo, self._hi = lo_flat, hi_flat
         self._layout = _layout(lower)
@@ -729,8 +735,11 @@ class GeneticSearch:
         return _score(fitness, feasible, self._sign)
 
     def _sample_uniform(self, seed: Array, n: int) -> Array:
-        """``[n, D]`` genomes uniform in the bounds, from ``seed [2]`` (see :func:`_seed`)."""
+        """``[n, D]`` genomes uniform in the bounds (or ``init_transform`` of the uniform
+        draws), from ``seed [2]`` (see :func:`_seed`)."""
         u = _to_uniform(_hash_bits(seed, (n, self._layout.size)))
+        if self.init_transform is not None:
+            return jnp.clip(self.init_transform(u).astype(self._lo.dtype), self._lo, self._hi)
         return self._lo + u * (self._hi - self._lo)
 
     def _with_best(self, state: EvolutionState, population, fitness, feasible):

@@ -125,6 +125,7 @@ class GraspObject(Protocol):
     def query_normal_split(self, query) -> tuple[jax.Array, jax.Array]: ...
     def segment_gap2_c(self, a, b, end_trim=None) -> jax.Array: ...
     def segment_signed_distance_c(self, a, b, end_trim=None) -> jax.Array: ...
+    def posed(self, position, rotation) -> GraspObject: ...
 
 
 def _float_dtype():
@@ -325,6 +326,12 @@ class Box:
         ``end_trim`` as in :meth:`segment_gap2_c`."""
         a, b = _local_segment(self, a, b, end_trim)
         return segment_box_distance_c(a, b, comps(self.half_extents))
+
+    def posed(self, position, rotation) -> Box:
+        """This box at ``position [3]`` (in) and hand-from-object ``rotation [3, 3]``
+        (unchecked, so it traces: a free wrist moves the object every evaluation)."""
+        return Box._unchecked(self.size, jnp.asarray(position, self.position.dtype),
+                              jnp.asarray(rotation, self.rotation.dtype))
 
     @classmethod
     def _unchecked(cls, size, position, rotation) -> Box:

@@ -26,11 +26,13 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
 from jaxgrasp import fitness as fit
 from jaxgrasp import metrics
+from jaxgrasp import wrist as wrist_mod
 from jaxgrasp.evolve import SearchConfig
 from jaxgrasp.hands import Hand, salisbury_hand
 from jaxgrasp.objectives import objective_weights
@@ -60,6 +62,10 @@ class GraspProblem:
             a built-in term replaces it; weight 1 unless ``objective``/``weights`` name it.
         rules: feasibility rules to apply (default all of :data:`~jaxgrasp.fitness.RULES`).
         extra_rules: own rules ``name -> fn(ctx) -> bool`` (True = satisfied).
+        wrist: ``"fixed"`` (default: the object at its given pose in the hand frame, the
+            paper's setup) or ``"free"``: the palm's pose is searched with the joints
+            (:mod:`jaxgrasp.wrist`); genomes are then ``{"joints": [F, J], "wrist": [6]}``,
+            the object must be bound, and the rule ``palm_clear`` keeps the palm out of it.
 
     Hashing is by identity (``eq=False``), so a problem can be a static ``jit`` argument.
     """
@@ -72,6 +78,7 @@ class GraspProblem:
     extra_terms: Mapping[str, Callable[[fit.GraspContext], Any]] | None = None
     rules: Sequence[str] | None = None
     extra_rules: Mapping[str, Callable[[fit.GraspContext], Any]] | None = None
+    wrist: str = "fixed"
 
     def __post_init__(self):
         weights, terms = fit.resolve_terms(objective_weights(self.objective, self.weights),
@@ -84,12 +91,24 @@ class GraspProblem:
             if not callable(fn):
                 raise TypeError(f"extra rule {name!r} must be callable(ctx) -> bool")
         set_ = lambda k, v: object.__setattr__(self, k, v)
+        extra_rules = dict(self.extra_rules or {})
+        if self.wrist not in ("fixed", "free"):
+            raise ValueError(f"wrist must be 'fixed' or 'free', got {self.wrist!r}")
+        if self.wrist == "free":
+            if self.obj is None:
+                raise ValueError("a free wrist needs the object bound (its bounds and seeds "
+                                 "come from it)")
+            geometry = self.obj.geometry()
+            set_("_wrist_bounds", wrist_mod.wrist_bounds(self.hand, geometry))
+            set_("_wrist_seeds", np.asarray(wrist_mod.seed_wrists(self.hand, geometry, 4096),
+                                            np.float32))
+            extra_rules.setdefault("palm_clear", wrist_mod.palm_clear_rule(self.hand))
         if not isinstance(self.objective, str):
             set_("objective", types.MappingProxyType(dict(self.objective)))
         set_("weights", types.MappingProxyType(weights))
         set_("extra_terms", types.MappingProxyType(dict(self.extra_terms or {})))
         set_("rules", rules)
-        set_("extra_rules", types.MappingProxyType(dict(self.extra_rules or {})))
+        set_("extra_rules", types.MappingProxyType(extra_rules))
         set_("_terms", types.MappingProxyType(terms))
         set_("_active", types.MappingProxyType({k: v for k, v in weights.items() if v != 0.0}))
         set_("_evaluate_jit", jax.jit(functools.partial(self._evaluate, params=self.params)))
@@ -97,19 +116,59 @@ class GraspProblem:
         set_("_reports", {})  # compiled report programs, by object shapes and thick promise
 
     @property
-    def lower(self) -> jax.Array:
-        """``[F, J]`` lower genome bounds = the hand's lower joint limits, rad."""
+    def lower(self):
+        """Lower genome bounds: ``[F, J]`` the hand's lower joint limits (rad); with a free
+        wrist ``{"joints": [F, J], "wrist": [6]}`` (in, rad)."""
+        if self.wrist == "free":
+            return {"joints": self.hand.lower,
+                    "wrist": jnp.asarray(self._wrist_bounds.lower, jnp.float32)}
         return self.hand.lower
 
     @property
-    def upper(self) -> jax.Array:
-        """``[F, J]`` upper genome bounds = the hand's upper joint limits, rad."""
+    def upper(self):
+        """Upper genome bounds, as :attr:`lower`."""
+        if self.wrist == "free":
+            return {"joints": self.hand.upper,
+                    "wrist": jnp.asarray(self._wrist_bounds.upper, jnp.float32)}
         return self.hand.upper
 
     @property
     def genome_shape(self) -> tuple[int, int]:
-        """``(F, J)``."""
+        """``(F, J)``, the joint angles' shape."""
         return tuple(self.hand.lower.shape)
+
+    def _genome_spec(self):
+        joints = jax.ShapeDtypeStruct(self.genome_shape, jnp.float32)
+        if self.wrist == "free":
+            return {"joints": joints, "wrist": jax.ShapeDtypeStruct((6,), jnp.float32)}
+        return joints
+
+    def pose(self, genome, obj=None):
+        """``(q [F, J], obj)``: a genome's joint angles and the object as the hand sees it
+        (with a free wrist: moved by the inverse of the wrist pose, :mod:`jaxgrasp.wrist`)."""
+        obj = self._object(obj)
+        if self.wrist == "free":
+            q = jnp.reshape(jnp.asarray(genome["joints"]), self.genome_shape)
+            return q, wrist_mod.object_in_hand(obj, jnp.asarray(genome["wrist"], jnp.float32))
+        return genome, obj
+
+    def init_transform(self):
+        """The engine's ``init_transform`` (:class:`~jaxgrasp.evolve.GeneticSearch`): with a
+        free wrist each initial genome takes a wrist seed facing the object
+        (:func:`jaxgrasp.wrist.seed_wrists`, chosen by its first wrist draw) and uniform joint
+        angles; ``None`` for a fixed wrist (uniform draws)."""
+        if self.wrist != "free":
+            return None
+        seeds = jnp.asarray(self._wrist_seeds)
+        lo, _ = jax.flatten_util.ravel_pytree(self.lower)
+        hi, _ = jax.flatten_util.ravel_pytree(self.upper)
+
+        def transform(u):  # flat order: joints (F * J), then wrist (6)
+            base = lo + u * (hi - lo)
+            i = jnp.minimum((u[:, -6] * seeds.shape[0]).astype(jnp.int32), seeds.shape[0] - 1)
+            return base.at[:, -6:].set(seeds[i])
+
+        return transform
 
     def _object(self, obj):
         if obj is None:
@@ -134,8 +193,8 @@ class GraspProblem:
     def context(self, q: jax.Array, obj=None, params=None) -> fit.GraspContext:
         """The :class:`~jaxgrasp.fitness.GraspContext` of genome ``q [F, J]`` (or ``[F*J]``)
         and ``obj`` (default the bound object)."""
-        return fit.make_context(self.hand, q, self._object(obj),
-                                self.params if params is None else params)
+        q, obj = self.pose(q, obj)
+        return fit.make_context(self.hand, q, obj, self.params if params is None else params)
 
     def fitness(self, q: jax.Array, obj=None, params=None):
         """``(value, feasible)`` of one genome: the function the engine vmaps.
@@ -189,7 +248,7 @@ class GraspProblem:
         obj = self._object(obj)
         ctx = self.context(q, obj, params)
         points, normals, active, model = metrics.grasp_contacts(ctx)
-        center = obj.center
+        center = ctx.obj.center
         q1 = metrics.epsilon_quality(points, normals, center, model, mask=active)
         return {
             "epsilon": q1,
@@ -217,7 +276,7 @@ class GraspProblem:
                 params.thick_box)
         with self._lock:
             if spec not in self._reports:
-                genome = jax.ShapeDtypeStruct(self.genome_shape, jnp.float32)
+                genome = self._genome_spec()
                 program = jax.jit(functools.partial(self._report_values, params=params))
                 self._reports[spec] = program.lower(genome, obj).compile()
             return self._reports[spec]
@@ -230,12 +289,18 @@ class GraspProblem:
         of every term), ``weights``, ``rules`` (``name -> bool``, True = satisfied),
         ``quality`` (:meth:`quality`: ``epsilon``, ``force_closure``, ``grasp_isotropy``,
         ``fingers_touching``, ``all_spheres_touch``), and ``joint_angles [F][J]`` (rad),
-        ``fingertips [F][3]`` (in) and ``distal_directions [F][3]`` (unit).
+        ``fingertips [F][3]`` (in) and ``distal_directions [F][3]`` (unit); with a free
+        wrist also ``wrist`` (``position`` in, ``rotvec`` rad, ``rotation``: the hand's pose in
+        the object's given frame) and ``object_in_hand`` (the object's pose in the hand frame).
         """
         obj = self._object(obj)
-        q = jnp.asarray(genome, jnp.float32).reshape(self.genome_shape)
+        if self.wrist == "free":
+            q = {"joints": jnp.asarray(genome["joints"], jnp.float32).reshape(self.genome_shape),
+                 "wrist": jnp.asarray(genome["wrist"], jnp.float32).reshape(6)}
+        else:
+            q = jnp.asarray(genome, jnp.float32).reshape(self.genome_shape)
         ev, quality = self.compile_report(obj)(q, obj)
-        return {
+        out = {
             "fitness": float(ev["fitness"]),
             "feasible": bool(ev["feasible"]),
             "components": {k: float(v) for k, v in ev["components"].items()},
@@ -243,11 +308,21 @@ class GraspProblem:
             "rules": {k: bool(v) for k, v in ev["rules"].items()},
             "quality": {k: (bool(v) if v.dtype == bool else float(v) if v.ndim == 0 else
                             np.asarray(v).tolist()) for k, v in quality.items()},
-            "joint_angles": np.asarray(q, float).tolist(),
+            "joint_angles": np.asarray(q["joints"] if self.wrist == "free" else q,
+                                       float).tolist(),
             "fingertips": np.asarray(ev["kinematics"].fingertips, float).tolist(),
             "distal_directions": np.asarray(ev["kinematics"].distal_directions,
                                             float).tolist(),
         }
+        if self.wrist == "free":
+            w = np.asarray(q["wrist"], float)
+            seen = self.pose(q, obj)[1]
+            out["wrist"] = {"position": w[:3].tolist(), "rotvec": w[3:].tolist(),
+                            "rotation": np.asarray(wrist_mod.rotvec_matrix(q["wrist"][3:]),
+                                                   float).tolist()}
+            out["object_in_hand"] = {"position": np.asarray(seen.position, float).tolist(),
+                                     "rotation": np.asarray(seen.rotation, float).tolist()}
+        return out
 
     def search(self, generations: int = 5000, *, config: SearchConfig | None = None,
                mutation_scale_final: float | None = 0.01, thick_box: bool | None = None,
@@ -287,6 +362,7 @@ class GraspProblem:
             params = params._replace(thick_box=bool(thick_box))
         return GraspSearch(self, generations, functools.partial(self.fitness, params=params),
                            () if self.obj is None else (self.obj,),
+                           init_transform=self.init_transform(),
                            **{f.name: getattr(config, f.name)
                               for f in dataclasses.fields(config)})
 

@@ -47,11 +47,11 @@ class GraspSearch(GeneticSearch):
     """
 
     def __init__(self, problem, generations: int, fitness: Callable, fitness_args: tuple,
-                 **config):
+                 init_transform: Callable | None = None, **config):
         self.problem = problem
         self.generations = int(generations)
         super().__init__(fitness, problem.lower, problem.upper, fitness_args=fitness_args,
-                         **config)
+                         init_transform=init_transform, **config)
 
     def check_generations(self, num_generations: int | None = None,
                           state: EvolutionState | None = None) -> int:

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["WristBounds", "rotvec_matrix", "matrix_rotvec", "object_in_hand", "posed",
-           "wrist_bounds", "approach_axis", "seed_wrists"]
+           "wrist_bounds", "approach_axis", "seed_wrists", "palm_points", "palm_clear_rule"]
 
 
 class WristBounds(NamedTuple):
@@ -183,3 +183,78 @@ def seed_wrists(hand, geometry, n: int, seed: int = 0, cone_deg: float = 20.0,
         out[i, :3] = target - rot @ reach
         out[i, 3:] = matrix_rotvec(rot)
     return out
+
+
+def palm_points(hand, spacing: float = 0.25) -> np.ndarray:
+    """``[M, 3]`` points on the palm's surface (hand frame, in) for the ``palm_clear`` rule.
+
+    A bounded palm solid gives its corners (every three of its planes meeting inside it), its
+    edge midpoints and a grid of ``spacing`` on each face; an unbounded one (the Salisbury
+    hand's half-space) gives a grid of ``spacing`` on its bounding plane, over the disc around
+    the finger bases that reaches one fingertip radius past the farthest base.
+    """
+    from itertools import combinations
+
+    from jaxgrasp.hands import fingertip_radii
+    from jaxgrasp.placement import palm_clearance
+
+    planes = np.asarray(hand.palm_planes, np.float64)
+    bases = np.asarray(hand.base_positions, np.float64)
+    out = []
+    for solid in planes:
+        rows = solid[np.linalg.norm(solid[:, :3], axis=1) > 0]
+        corners = []
+        for i, j, k in combinations(range(len(rows)), 3):
+            a = rows[[i, j, k], :3]
+            if abs(np.linalg.det(a)) < 1e-9:
+                continue
+            x = np.linalg.solve(a, rows[[i, j, k], 3])
+            if np.all(rows[:, :3] @ x - rows[:, 3] <= 1e-7):
+                corners.append(x)
+        if len(corners) >= 4:  # bounded: corners, edge midpoints, face grids
+            corners = np.unique(np.round(np.asarray(corners), 9), axis=0)
+            pts = [corners]
+            for n_d in rows:
+                on = corners[np.abs(corners @ n_d[:3] - n_d[3]) < 1e-7]
+                if len(on) < 3:
+                    continue
+                lo, hi = on.min(axis=0), on.max(axis=0)
+                axes = [np.linspace(lo[c], hi[c], max(2, int(np.ceil((hi[c] - lo[c]) / spacing))
+                                                   + 1)) for c in range(3)]
+                grid = np.stack(np.meshgrid(*axes), -1).reshape(-1, 3)
+                grid = grid - np.outer(grid @ n_d[:3] - n_d[3], n_d[:3])  # onto the face
+                inside = np.all(rows[:, :3] @ grid.T - rows[:, 3:4] <= 1e-6, axis=0)
+                pts.append(grid[inside])
+            out.append(np.concatenate(pts))
+        elif len(rows) == 1:  # a half-space: a disc of the plane around the finger bases
+            n, d = rows[0, :3], rows[0, 3]
+            centre = bases.mean(axis=0)
+            centre = centre - (centre @ n - d) * n
+            radius = (np.max(np.linalg.norm(bases - centre, axis=1))
+                      + float(np.max(np.asarray(fingertip_radii(hand)))))
+            u = np.cross(n, np.eye(3)[int(np.argmin(np.abs(n)))])
+            u /= np.linalg.norm(u)
+            v = np.cross(n, u)
+            s = np.arange(-radius, radius + 1e-9, spacing)
+            a, b = np.meshgrid(s, s)
+            keep = a ** 2 + b ** 2 <= radius ** 2
+            out.append(centre + a[keep][:, None] * u + b[keep][:, None] * v)
+    if not out:
+        return np.zeros((0, 3))
+    pts = np.concatenate(out)
+    # keep the points on the palm's outer surface (not buried inside another palm solid)
+    return pts[palm_clearance(hand, pts) >= -1e-6]
+
+
+def palm_clear_rule(hand):
+    """The rule ``palm_clear(ctx) -> bool``: every point of :func:`palm_points` is outside the
+    object (signed distance >= 0): the palm does not enter it."""
+    points = palm_points(hand)
+
+    def palm_clear(ctx):
+        if points.shape[0] == 0:
+            return jnp.bool_(True)
+        pts = jnp.asarray(points, jnp.float32)
+        return jnp.all(ctx.obj.signed_distance(pts) >= 0.0)
+
+    return palm_clear
