@@ -57,10 +57,12 @@ class ConfigError(ValueError):
 #: the others the run's (:class:`RunConfig`).
 SEARCH_KEYS = ("population", "generations", "seed", "num_elites", "tournament_size",
                "crossover", "crossover_rate", "crossover_groups", "mutation", "mutation_rate",
-               "mutation_scale", "mutation_scale_final", "bounds", "chunk", "restarts", "pick")
+               "mutation_scale", "mutation_scale_final", "bounds", "chunk", "restarts", "pick",
+               "candidates", "candidate_distance")
 _GA_KEYS = ("num_elites", "tournament_size", "crossover", "crossover_rate", "crossover_groups",
             "mutation", "mutation_rate", "mutation_scale", "bounds")
-_RUN_KEYS = ("generations", "seed", "mutation_scale_final", "chunk", "restarts", "pick")
+_RUN_KEYS = ("generations", "seed", "mutation_scale_final", "chunk", "restarts", "pick",
+             "candidates", "candidate_distance")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +97,11 @@ class RunConfig:
     # which restart is reported: "fitness" (the engine's best) or "physics" (the best one, in
     # the engine's ranking, that passes the MuJoCo hold test; needs restarts > 1)
     pick: str = "fitness"
+    wrist: str = "fixed"  # "fixed" (the object's given pose in the hand) or "free" (searched)
+    # K > 0: the best K distinct grasps of the final population(s), each hold-tested; the
+    # reported grasp is the best one that holds
+    candidates: int = 0
+    candidate_distance: float = 0.2  # rad (joints, wrist rotation) and in (wrist position)
 
     def search_table(self) -> dict:
         """The ``[search]`` table (:data:`SEARCH_KEYS`). ``restarts`` only when > 1 and
@@ -107,6 +114,8 @@ class RunConfig:
             del d["restarts"]
         if d["pick"] == "fitness":
             del d["pick"]
+        if d["candidates"] == 0:
+            del d["candidates"], d["candidate_distance"]
         return d
 
     def to_dict(self) -> dict:
@@ -237,7 +246,7 @@ def build(cfg: RunConfig, thick_box: bool | None = None):
     obj = make_object(cfg, hand)
     try:
         problem = GraspProblem(hand, obj, objective=cfg.objective, weights=cfg.weights,
-                               params=fitness_params(cfg, hand))
+                               params=fitness_params(cfg, hand), wrist=cfg.wrist)
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None
     search = problem.search(cfg.generations, config=cfg.search,
@@ -246,7 +255,7 @@ def build(cfg: RunConfig, thick_box: bool | None = None):
 
 
 def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
-                  restarts=None, held=None) -> dict:
+                  restarts=None, held=None, candidates=None) -> dict:
     """The record of a run (the CLI's result.json): ``problem.report`` of the best grasp in
     ``state`` (one search) and the run's settings.
 
@@ -254,6 +263,8 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
     ``history`` are then the winner's); adds ``restarts``, ``best_restart`` and the
     per-restart best fitness, and counts every restart's evaluations. ``held``: the
     :func:`~jaxgrasp.search.physics_pick` verdicts of ``--pick physics`` (``[K]`` bool).
+    ``candidates``: :func:`~jaxgrasp.search.candidate_grasps` of ``--candidates K``; the record
+    then reports the best one that holds (the best one when none holds) and lists them all.
     """
     import jax
     import numpy as np
@@ -264,8 +275,13 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
     from jaxgrasp.search import best_restart, pick_held
     from jaxgrasp.units import METRES_PER_INCH
 
-    q = search.genome(state.best_genome)
-    r = problem.report(q)
+    if candidates:
+        chosen = next((c for c in candidates if c.get("holds")), candidates[0])
+        q, r = chosen["genome"], chosen["report"]
+    else:
+        q = search.genome(state.best_genome)
+        r = problem.report(q)
+    joints_q, seen = problem.pose(q)
     hand, info = problem.hand, problem.hand.info
     evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
     tips = np.asarray(r["fingertips"], float)
@@ -279,7 +295,7 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
         "hand": {"name": info.name, "spec": cfg.hand, "model_file": info.model_path,
                  "root_body": info.root_body, "fingertips": names,
                  "fingertip_selection": None if cfg.fingertips is None else list(cfg.fingertips)},
-        "joint_angles": r["joint_angles"], "joints": joint_mapping(hand, q),
+        "joint_angles": r["joint_angles"], "joints": joint_mapping(hand, joints_q),
         "fingertips": {n: p.tolist() for n, p in zip(names, tips)},
         "distal_directions": r["distal_directions"],
         "fingertip_radius": float(radii[0]) if np.all(radii == radii[0]) else radii.tolist(),
@@ -289,9 +305,9 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
         # the object's pose in the frame of the hand's root body, in the model's unit (metres),
         # so that the grasp can be set up in MuJoCo from the model file alone
         "object_in_root_body": {"body": info.root_body, "unit": "m",
-                                "position": (np.asarray(obj["position"], float)
+                                "position": (np.asarray(seen.position, float)
                                              * METRES_PER_INCH).tolist(),
-                                "rotation": obj["rotation"]},
+                                "rotation": np.asarray(seen.rotation, float).tolist()},
         **{k: r[k] for k in ("fitness", "components", "weights")},
         "feasible": r["feasible"] and bool(state.best_feasible),
         "rules": r["rules"], "quality": r["quality"],
@@ -301,6 +317,12 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
         "evaluations_per_s": evaluations / wall if wall > 0 else None,
         "history_final": {k: (v[-1] if v else None) for k, v in history.items()},
     }
+    if "wrist" in r:
+        result.update(wrist=r["wrist"], object_in_hand=r["object_in_hand"])
+    if candidates:
+        result["candidates"] = [candidate_record(problem, c) for c in candidates]
+        result["best_candidate"] = next((c["rank"] for c in candidates if c.get("holds")), 0)
+        result["candidates_holding"] = sum(bool(c.get("holds")) for c in candidates)
     if restarts is not None:
         fit = np.asarray(restarts.best_fitness, float)
         result.update(
@@ -312,6 +334,22 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
                                                              restarts.best_feasible, held),
                       restart_physics_success=list(held))
     return result
+
+
+def candidate_record(problem, candidate: dict) -> dict:
+    """One entry of result.json's ``candidates``: rank, joints, wrist, fitness, components,
+    Q1 and the hold test's verdict of a :func:`~jaxgrasp.search.candidate_grasps` grasp."""
+    from jaxgrasp.hands import joint_mapping
+
+    r = candidate["report"]
+    q, _ = problem.pose(candidate["genome"])
+    out = {"rank": candidate["rank"], "joint_angles": r["joint_angles"],
+           "joints": joint_mapping(problem.hand, q), "wrist": r.get("wrist"),
+           "fitness": r["fitness"], "feasible": r["feasible"], "components": r["components"],
+           "q1": r["quality"]["epsilon"], "force_closure": r["quality"]["force_closure"]}
+    if "physics" in candidate:
+        out.update(holds=candidate["holds"], physics=candidate["physics"])
+    return out
 
 
 def default_cache_dir() -> str:
@@ -378,6 +416,7 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
 
     _choice("preset", cfg.preset, list(PRESETS))
     _choice("objective", cfg.objective, list(OBJECTIVES))
+    _choice("wrist", cfg.wrist, ["fixed", "free"])
     if not isinstance(cfg.hand, str) or not (cfg.hand in HANDS or cfg.hand.endswith(".xml")):
         raise ConfigError(f"hand must be one of {', '.join(sorted(HANDS))} or an MJCF file "
                           f"(.xml); got {cfg.hand!r}")
@@ -402,6 +441,9 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
                                      positive=True),
         chunk=_number("chunk", cfg.chunk, integer=True, low=1),
         restarts=_number("restarts", cfg.restarts, integer=True, low=1),
+        candidates=_number("candidates", cfg.candidates, integer=True, nonneg=True),
+        candidate_distance=_number("candidate_distance", cfg.candidate_distance,
+                                   positive=True),
         pick=_choice("pick", cfg.pick, ["fitness", "physics"]))
     if run["pick"] == "physics" and run["restarts"] == 1:
         raise ConfigError("pick = physics chooses among restarts: set restarts to 2 or more")
@@ -472,7 +514,7 @@ def load_toml(path) -> dict:
     out: dict[str, Any] = {}
     search_fields = set(SEARCH_KEYS)
     for key, value in data.items():
-        if key in ("preset", "hand", "objective", "fingertips"):
+        if key in ("preset", "hand", "objective", "fingertips", "wrist"):
             out[key] = value
         elif key in _SECTIONS:
             if not isinstance(value, dict):
@@ -496,7 +538,7 @@ def load_toml(path) -> dict:
             out["search"] = dict(value)
         else:
             raise ConfigError(f"{path}: unknown key {key!r}; valid top-level keys: preset, hand, "
-                              "fingertips, objective, object, fitness, weights, search")
+                              "fingertips, wrist, objective, object, fitness, weights, search")
     return out
 
 

@@ -103,8 +103,11 @@ def summary(result: dict) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(directory: str, result: dict, history: dict, problem, q, plots: bool = True):
-    """result.json, history.csv and (``plots``) grasp.png and convergence.png of genome ``q``."""
+def write_outputs(directory: str, result: dict, history: dict, problem, q, plots: bool = True,
+                  candidates=None) -> list[str]:
+    """result.json, history.csv and (``plots``) grasp.png and convergence.png of genome ``q``;
+    with ``candidates`` (:func:`~jaxgrasp.search.candidate_grasps`) also preview.html (needs
+    plotly; without it a note says so). Returns the names of the files written."""
     os.makedirs(directory, exist_ok=True)
     _atomic_write(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
     rows = zip(history["best"], history["mean"], history["feasible_fraction"])
@@ -112,12 +115,49 @@ def write_outputs(directory: str, result: dict, history: dict, problem, q, plots
         f"{i},{','.join(f'{v:.7g}' for v in row)}" for i, row in enumerate(rows, 1)]
     _atomic_write(os.path.join(directory, "history.csv"),  # the csv module's line ends
                   "".join(line + "\r\n" for line in lines))
+    written = ["result.json", "history.csv"]
     if plots:
         from jaxgrasp import viz
 
         title = (f"{result['preset']}: fitness {result['fitness']:.3f}"
                  f"{'' if result['feasible'] else ' (INFEASIBLE)'}")
-        viz.plot_grasp(problem.hand, q, problem.obj, result["sphere_radius"], title=title,
+        joints, seen = problem.pose(q)
+        viz.plot_grasp(problem.hand, joints, seen, result["sphere_radius"], title=title,
                        components=_weighted(result),
                        path=os.path.join(directory, "grasp.png"))
         viz.plot_convergence(history, path=os.path.join(directory, "convergence.png"))
+        written += ["grasp.png", "convergence.png"]
+    if candidates:
+        try:
+            write_candidate_preview(os.path.join(directory, "preview.html"), problem,
+                                    candidates, title=f"{result['preset']}: "
+                                    f"{result['hand']['name']} hand, {result['object']['label']}")
+            written.append("preview.html")
+        except ImportError as e:
+            print(f"  note: {e}")
+    return written
+
+
+def write_candidate_preview(path: str, problem, candidates, title=None) -> str:
+    """preview.html of :func:`~jaxgrasp.search.candidate_grasps` (:mod:`jaxgrasp.preview`),
+    written atomically."""
+    import numpy as np
+
+    from jaxgrasp import preview
+
+    entries = []
+    for c in candidates:
+        q, _ = problem.pose(c["genome"])
+        r = c["report"]
+        meshes = preview.hand_meshes(problem.hand, q)
+        if "wrist" in r:  # the hand moved to its wrist pose, around the object as given
+            rot, t = np.asarray(r["wrist"]["rotation"]), np.asarray(r["wrist"]["position"])
+            meshes = [(np.asarray(v) @ rot.T + t, f) for v, f in meshes]
+        entries.append({"meshes": meshes,
+                        "fitness": r["fitness"], "feasible": r["feasible"],
+                        "components": r["components"], "q1": r["quality"]["epsilon"],
+                        "verdict": c.get("physics"), "label": f"candidate {c['rank']}"})
+    tmp = path + ".tmp.html"
+    preview.write_preview(tmp, problem.obj.geometry(), entries, title=title)
+    os.replace(tmp, path)
+    return path

@@ -61,6 +61,12 @@ def parser() -> argparse.ArgumentParser:
         help="independent searches, run together; the best is reported (default 1)")
     add("--pick", metavar="fitness|physics", help="the restart reported: the best (default) or "
         "the best that holds in the MuJoCo hold test (needs --restarts K > 1 and mujoco)")
+    add("--wrist", metavar="fixed|free", help="fixed: the object at its given pose in the hand "
+        "(default); free: the palm's pose is searched too")
+    add("--candidates", type=int, metavar="K", help="report the best K distinct grasps, each "
+        "hold-tested in MuJoCo; the best one that holds is the result (needs mujoco)")
+    add("--candidate-distance", type=float, metavar="D", help="the least difference between "
+        "two candidates in some joint (rad) or wrist gene (in, rad) (default 0.2)")
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     add("--sphere-radius", type=float,
@@ -105,9 +111,11 @@ def config_from_args(args) -> RunConfig:
                  size=triple(args.size), position=triple(args.position),
                  euler=triple(args.euler), sphere_radius=args.sphere_radius,
                  max_penetration=args.max_penetration, weights=weights or None,
+                 wrist=args.wrist,
                  search=dict(population=args.population, generations=args.generations,
                              seed=args.seed, chunk=args.chunk, restarts=args.restarts,
-                             pick=args.pick))
+                             pick=args.pick, candidates=args.candidates,
+                             candidate_distance=args.candidate_distance))
     return config.resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
 
 
@@ -219,11 +227,14 @@ def _main(args) -> int:
             return 130
         import numpy as np
 
-        from jaxgrasp.search import best_restart, physics_pick, restart_state
+        from jaxgrasp.search import best_restart, candidate_grasps, physics_pick, restart_state
         from jaxgrasp.validate import validate_result
 
-        restarts, held = None, None
+        restarts, held, candidates = None, None, None
         try:  # the hold test needs mujoco
+            if cfg.candidates:  # from every restart's final population
+                candidates = candidate_grasps(search, state, cfg.candidates,
+                                              cfg.candidate_distance)
             if cfg.restarts > 1:  # report, plot and write the winning restart
                 restarts, w = state, best_restart(search, state)
                 if cfg.pick == "physics":
@@ -232,20 +243,21 @@ def _main(args) -> int:
                 history = {k: np.asarray(v, float).reshape(-1, cfg.restarts)[:, w].tolist()
                            for k, v in history.items()}
             result = config.result_record(cfg, problem, search, state, history, wall,
-                                          restarts=restarts, held=held)
+                                          restarts=restarts, held=held, candidates=candidates)
             if args.validate:
                 result["validation"] = validate_result(result)
         except ModuleNotFoundError as e:
             if e.name != "mujoco":
                 raise
-            raise ConfigError("the MuJoCo hold test (--pick physics, --validate) needs mujoco: "
-                              "pip install 'jaxgrasp[physics]'") from None
+            raise ConfigError("the MuJoCo hold test (--pick physics, --candidates, --validate) "
+                              "needs mujoco: pip install 'jaxgrasp[physics]'") from None
         print(summary(result))
         if out:
-            write_outputs(out, result, history, problem, search.genome(state.best_genome),
-                          plots=not args.no_plots)
-            print(f"  wrote {out}/result.json, history.csv"
-                  f"{'' if args.no_plots else ', grasp.png, convergence.png'}")
+            best = (candidates[result["best_candidate"]]["genome"] if candidates
+                    else search.genome(state.best_genome))
+            written = write_outputs(out, result, history, problem, best,
+                                    plots=not args.no_plots, candidates=candidates)
+            print(f"  wrote {', '.join(f'{out}/{name}' for name in written)}")
         return 0
 
 

@@ -25,6 +25,7 @@ from jaxgrasp.evolve import EvolutionState, GeneticSearch, History, RunResult
 __all__ = [
     "GraspSearch",
     "best_restart",
+    "candidate_grasps",
     "init_restarts",
     "physics_pick",
     "pick_held",
@@ -174,6 +175,49 @@ def physics_pick(hand, obj, search: GeneticSearch, state,
     results = validate_many([(hand, obj, q) for q in genomes], processes=processes)
     held = [bool(r.success) for r in results]
     return pick_held(search, state.best_fitness, state.best_feasible, held), held
+
+
+def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
+                     min_distance: float = 0.2, validate: bool = True,
+                     processes: int | None = None, config=None) -> list[dict]:
+    """The best ``k`` distinct grasps of a search's final population(s), each checked in
+    MuJoCo: a list of dicts, best first in the engine's ranking.
+
+    The members of ``state``'s population (a batched state of restarts: all their
+    populations, and every restart's best) are ranked as the engine ranks and taken greedily
+    when farther than ``min_distance`` from every one taken
+    (:func:`jaxgrasp.candidates.distinct_top_k`: the largest difference of one gene, rad for
+    joints, in and rad for the wrist genes).  Each dict: ``genome`` (the pytree), ``rank``,
+    the problem's ``report`` of it, and with ``validate`` the hold test's ``physics``
+    (:func:`jaxgrasp.physics.validate_many`, a process per CPU core; ``config`` a
+    ``ValidationConfig``) and ``holds``.
+    """
+    from jaxgrasp.candidates import distinct_top_k
+
+    problem = search.problem
+    d = state.population.shape[-1]
+    genomes = np.concatenate([np.asarray(state.population).reshape(-1, d),
+                              np.asarray(state.best_genome).reshape(-1, d)])
+    fitness = np.concatenate([np.asarray(state.fitness).reshape(-1),
+                              np.asarray(state.best_fitness).reshape(-1)])
+    feasible = np.concatenate([np.asarray(state.feasible).reshape(-1),
+                               np.asarray(state.best_feasible).reshape(-1)])
+    chosen = distinct_top_k(genomes, fitness, feasible, k, min_distance)
+    out = []
+    for rank, i in enumerate(chosen):
+        genome = search.genome(jnp.asarray(genomes[i]))
+        out.append({"rank": rank, "genome": genome, "report": problem.report(genome)})
+    if validate and out:
+        from jaxgrasp.physics import validate_many
+
+        jobs = []
+        for c in out:
+            q, seen = problem.pose(c["genome"])
+            jobs.append((problem.hand, seen, np.asarray(q)))
+        for c, res in zip(out, validate_many(jobs, processes=processes, config=config)):
+            c["physics"] = res.to_dict()
+            c["holds"] = bool(res.success)
+    return out
 
 
 # -- runs in chunks ----------------------------------------------------------------------------
