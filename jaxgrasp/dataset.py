@@ -9,7 +9,14 @@ the centre of the hand's reach or searched around with ``--wrist free``) runs ``
 independent searches in one compiled call; the best ``--grasps`` distinct grasps of their
 final populations are hold-tested in MuJoCo (:func:`jaxgrasp.search.candidate_grasps`) and
 written, with their verdicts, to ``OUT/<object>.json`` (atomically).  ``OUT/summary.csv`` has a
-row per object: candidates, held, distinct, seconds.
+row per object: candidates, held, distinct, best fitness, seconds (from ``OUT/timing.csv``; the
+object files hold nothing that depends on the machine or the time).
+
+With ``--ray [ADDRESS]`` (the ``ray`` extra) every object is a Ray task (one CPU, or
+``--ray-gpus`` GPUs): on a local cluster, or on the cluster at ``ADDRESS``.  A task whose
+worker dies is run again elsewhere (``--ray-retries``); the driver writes every file as its
+task returns, so no object is lost or written twice, and the files are those of a
+one-machine run.
 
 Seeds come from the object, not from the order of the run: object ``name`` is searched with
 seed ``crc32(name) + --seed``, so a rerun, a subset, or another machine gives the same file.
@@ -59,6 +66,12 @@ def parser() -> argparse.ArgumentParser:
     add("--objective", default="paper")
     add("--processes", type=int, default=None, help="hold-test processes (default: CPU count)")
     add("--no-progress", action="store_true")
+    add("--ray", nargs="?", const="local", metavar="ADDRESS",
+        help="spread the objects over Ray tasks: a local cluster, or the cluster at ADDRESS "
+        "('auto': the one this machine belongs to); needs ray")
+    add("--ray-cpus", type=int, help="CPUs of a local Ray cluster (default: all)")
+    add("--ray-gpus", type=float, default=0.0, help="GPUs each object's task asks Ray for")
+    add("--ray-retries", type=int, default=3, help="retries of a task whose worker died")
     return p
 
 
@@ -105,19 +118,17 @@ def grasp_object(args, name: str, path: str) -> dict:
                     candidates=args.grasps, candidate_distance=args.candidate_distance)),
         valid_weights=set(fitness.TERMS))
     problem, obj, search = config.build(cfg)
-    t0 = time.perf_counter()
     key = jax.random.key(cfg.seed)
     state = (run_restarts(search, key, cfg.restarts) if cfg.restarts > 1
              else search.run(key)).state
     found = candidate_grasps(search, state, cfg.candidates, cfg.candidate_distance,
                              processes=args.processes)
-    seconds = time.perf_counter() - t0
     grasps = [config.candidate_record(problem, c) for c in found]
     return {"object": name, "file": os.path.abspath(path), "hand": problem.hand.info.name,
             "seed": cfg.seed, "wrist": cfg.wrist, "unit": "inch",
             "object_record": obj.geometry().label, "grasps": grasps,
             "candidates": len(grasps), "held": sum(bool(g.get("holds")) for g in grasps),
-            "seconds": seconds, "settings": cfg.to_dict()}
+            "settings": cfg.to_dict()}
 
 
 def _atomic_json(path: str, doc) -> None:
@@ -126,8 +137,26 @@ def _atomic_json(path: str, doc) -> None:
     os.replace(path + ".tmp", path)
 
 
+def _read_times(out: str) -> dict:
+    path = os.path.join(out, "timing.csv")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        rows = [line.rstrip("\n").split(",") for line in f][1:]
+    return {r[0]: float(r[1]) for r in rows if len(r) >= 2}
+
+
+def _write_times(out: str, times: dict) -> None:
+    text = "object,seconds\n" + "".join(f"{k},{v:.3f}\n" for k, v in times.items())
+    with open(os.path.join(out, "timing.csv.tmp"), "w") as f:
+        f.write(text)
+    os.replace(os.path.join(out, "timing.csv.tmp"), os.path.join(out, "timing.csv"))
+
+
 def summary_rows(out: str, names) -> list[dict]:
-    """The summary row of every finished object (its file read back)."""
+    """The summary row of every finished object (its file read back, its time from
+    ``timing.csv``: the seconds its search and hold tests took, where this folder knows)."""
+    times = _read_times(out)
     rows = []
     for name in names:
         path = os.path.join(out, f"{name}.json")
@@ -135,11 +164,10 @@ def summary_rows(out: str, names) -> list[dict]:
             continue
         with open(path) as f:
             r = json.load(f)
-        held = [g for g in r["grasps"] if g.get("holds")]
-        rows.append({"object": name, "candidates": r["candidates"], "held": len(held),
+        rows.append({"object": name, "candidates": r["candidates"], "held": r["held"],
                      "distinct": r["candidates"],
                      "best_fitness": max((g["fitness"] for g in r["grasps"]), default=None),
-                     "seconds": round(r["seconds"], 2)})
+                     "seconds": times.get(name)})
     return rows
 
 
@@ -151,34 +179,85 @@ def write_summary(out: str, rows: list[dict]) -> None:
     os.replace(os.path.join(out, "summary.csv.tmp"), os.path.join(out, "summary.csv"))
 
 
+def _task(args: dict, name: str, path: str) -> tuple[dict, float]:
+    """One object's record and seconds (run here or in a Ray worker)."""
+    log = os.environ.get("JAXGRASP_DATASET_TASK_LOG")
+    if log:  # where a task runs, for tests that stop workers mid-task
+        os.makedirs(log, exist_ok=True)
+        with open(os.path.join(log, f"{name}.{os.getpid()}"), "w"):
+            pass
+    from jaxgrasp.config import default_cache_dir, use_compilation_cache
+
+    use_compilation_cache(default_cache_dir())  # a worker compiles a shape once, ever
+    t0 = time.perf_counter()
+    record = grasp_object(argparse.Namespace(**args), name, path)
+    return record, time.perf_counter() - t0
+
+
+def _local(args, todo):
+    for name, path in todo:
+        yield name, _task(vars(args), name, path)
+
+
+def _ray(args, todo):
+    """The objects as Ray tasks, each retried on another worker when its worker dies; the
+    driver writes every file, so none is written twice."""
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise ConfigError("--ray needs ray: pip install 'jaxgrasp[ray]'") from None
+    ray.init(address=None if args.ray == "local" else args.ray, include_dashboard=False,
+             log_to_driver=False, ignore_reinit_error=True,
+             **({"num_cpus": args.ray_cpus} if args.ray == "local" and args.ray_cpus else {}))
+    task = ray.remote(num_cpus=1, num_gpus=args.ray_gpus, max_retries=args.ray_retries)(_task)
+    settings = dict(vars(args), processes=1)  # one worker = one CPU: hold tests in-process
+    pending = {task.remote(settings, name, path): name for name, path in todo}
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                yield pending.pop(ref), ray.get(ref)
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        ray.shutdown()
+
+
 def main(argv=None) -> int:
     try:
         args = parser().parse_args(argv)
         if args.grasps < 1:
             raise ConfigError(f"--grasps must be >= 1, got {args.grasps}")
         objects = object_files(args.objects)
+        names = [n for n, _ in objects]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"--objects {args.objects}: two objects share a name")
         os.makedirs(args.out, exist_ok=True)
-        todo = [(n, p) for n, p in objects if not os.path.exists(os.path.join(args.out,
-                                                                               f"{n}.json"))]
+        todo = [(n, p) for n, p in objects
+                if not os.path.exists(os.path.join(args.out, f"{n}.json"))]
         progress = not args.no_progress and sys.stderr.isatty()
-        t0, done = time.perf_counter(), len(objects) - len(todo)
+        t0, done, held = time.perf_counter(), len(objects) - len(todo), 0
+        times = _read_times(args.out)
         try:
-            for name, path in todo:
-                record = grasp_object(args, name, path)
+            for name, (record, seconds) in (_ray if args.ray else _local)(args, todo):
                 _atomic_json(os.path.join(args.out, f"{name}.json"), record)
+                times[name] = seconds
+                _write_times(args.out, times)
                 done += 1
-                rows = summary_rows(args.out, [n for n, _ in objects])
-                write_summary(args.out, rows)
-                held = sum(r["held"] for r in rows)
+                held += record["held"]
                 rate = held / max(time.perf_counter() - t0, 1e-9)
                 line = (f"[{done}/{len(objects)}] {name}: {record['held']}/"
-                        f"{record['candidates']} held ({rate:.2f} held grasps/s)")
-                print(("\r" + line) if progress else line, file=sys.stderr, flush=True)
+                        f"{record['candidates']} held; {rate:.3g} held grasps/s")
+                print(("\r" + line) if progress else line, file=sys.stderr, end="" if progress
+                      else "\n", flush=True)
         except KeyboardInterrupt:
+            write_summary(args.out, summary_rows(args.out, names))
             print(f"\njaxgrasp.dataset: interrupted; {done}/{len(objects)} objects done in "
                   f"{args.out}; run the same command again to continue", file=sys.stderr)
             return 130
-        rows = summary_rows(args.out, [n for n, _ in objects])
+        if progress:
+            print(file=sys.stderr)
+        rows = summary_rows(args.out, names)
         write_summary(args.out, rows)
         print(f"{len(rows)} objects, {sum(r['candidates'] for r in rows)} grasps, "
               f"{sum(r['held'] for r in rows)} held; {args.out}/summary.csv")
