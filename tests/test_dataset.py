@@ -1,0 +1,133 @@
+"""python -m jaxgrasp.dataset: bad input, a small data set, resuming, and the same files from a
+local Ray cluster, also when a worker is killed mid-task."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from jaxgrasp import dataset
+
+TINY = ["--population", "16", "--generations", "4", "--restarts", "1", "--grasps", "2",
+        "--no-progress", "--processes", "1"]
+
+
+def _box_mesh(path, size):
+    """A box as an OBJ file (metres): every test object has the same topology, so the
+    searches share one compiled program."""
+    hx, hy, hz = (s / 2 for s in size)
+    v = [(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    lines = [f"v {x} {y} {z}" for x, y, z in v]
+    for a, b, c, d in quads:
+        lines += [f"f {a + 1} {b + 1} {c + 1}", f"f {a + 1} {c + 1} {d + 1}"]
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="module")
+def objects(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("objects")
+    for i, size in enumerate([(0.03, 0.03, 0.05), (0.04, 0.025, 0.03), (0.035, 0.035, 0.035)]):
+        _box_mesh(folder / f"box{i}.obj", size)
+    return folder
+
+
+def _files(out):
+    return {f: (out / f).read_bytes() for f in sorted(os.listdir(out)) if f.endswith(".json")}
+
+
+@pytest.fixture(scope="module")
+def local_run(objects, tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    assert dataset.main(["--objects", str(objects), "--out", str(out), *TINY]) == 0
+    return out
+
+
+def test_bad_input_is_one_line(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for args, message in [(["--objects", str(empty)], "no objects"),
+                          (["--objects", str(tmp_path / "nope")], "no such folder"),
+                          (["--objects", str(empty), "--grasps", "0"], "--grasps must be >= 1")]:
+        assert dataset.main([*args, "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+
+
+def test_without_ray_the_flag_names_the_extra(objects, tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert dataset.main(["--objects", str(objects), "--out", str(tmp_path), "--ray",
+                         *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["jaxgrasp.dataset: error: --ray needs ray: pip install 'jaxgrasp[ray]'"]
+
+
+def test_a_small_data_set(local_run):
+    files = _files(local_run)
+    assert sorted(files) == ["box0.json", "box1.json", "box2.json"]
+    for name, text in files.items():
+        r = json.loads(text)
+        assert r["object"] == name[:-5] and r["candidates"] == len(r["grasps"]) <= 2
+        for g in r["grasps"]:
+            assert isinstance(g["holds"], bool) and "directions" in g["physics"]
+            assert len(g["wrist"]["position"]) == 3
+    rows = (local_run / "summary.csv").read_text().splitlines()
+    assert rows[0] == ",".join(dataset.SUMMARY_FIELDS) and len(rows) == 4
+
+
+def test_seeds_come_from_the_object_not_the_order(objects, local_run, tmp_path):
+    """One object alone (a manifest of it) gives the same file as in the whole run."""
+    manifest = tmp_path / "one.json"
+    manifest.write_text(json.dumps({"objects": [{"name": "box1",
+                                                 "file": str(objects / "box1.obj")}]}))
+    out = tmp_path / "out"
+    assert dataset.main(["--objects", str(manifest), "--out", str(out), *TINY]) == 0
+    assert (out / "box1.json").read_bytes() == (local_run / "box1.json").read_bytes()
+
+
+def test_a_rerun_skips_finished_objects(objects, local_run, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "box0.json").write_bytes((local_run / "box0.json").read_bytes())
+    assert dataset.main(["--objects", str(objects), "--out", str(out), *TINY]) == 0
+    err = capsys.readouterr().err
+    assert "box0" not in err and "box1" in err
+    assert _files(out) == _files(local_run)
+
+
+def test_ray_gives_the_same_files(objects, local_run, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    assert dataset.main(["--objects", str(objects), "--out", str(out), "--ray",
+                         "--ray-cpus", "2", *TINY]) == 0
+    assert _files(out) == _files(local_run)
+
+
+def test_ray_survives_a_killed_worker(objects, local_run, tmp_path):
+    pytest.importorskip("ray")
+    out, log = tmp_path / "ray", tmp_path / "log"
+    env = dict(os.environ, JAXGRASP_DATASET_TASK_LOG=str(log),
+               PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "jaxgrasp.dataset", "--objects",
+                             str(objects), "--out", str(out), "--ray", "--ray-cpus", "2",
+                             *TINY], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    killed, deadline = None, time.time() + 300
+    while killed is None and time.time() < deadline and proc.poll() is None:
+        starts = sorted(log.iterdir()) if log.exists() else []
+        if starts:
+            name, pid = starts[0].name.rsplit(".", 1)
+            time.sleep(1.0)  # mid-task: importing, compiling or searching
+            os.kill(int(pid), signal.SIGKILL)
+            killed = name
+        time.sleep(0.2)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert killed and proc.returncode == 0, stderr.decode()[-2000:]
+    assert _files(out) == _files(local_run)
+    starts = [f.name.rsplit(".", 1)[0] for f in log.iterdir()]
+    assert starts.count(killed) >= 2  # it ran again elsewhere
+    assert np.all([n.startswith("box") for n in starts])
