@@ -46,6 +46,13 @@ __all__ = [
     "squeeze_targets",
     "validate_grasp",
     "validate_many",
+    "HandDesc",
+    "ModelJob",
+    "hand_desc",
+    "joint_targets",
+    "scene_spec",
+    "model_from_hand",
+    "posed_data",
 ]
 
 INCH = METRES_PER_INCH  # metres per inch
@@ -485,6 +492,46 @@ def squeeze_targets(model, data, idx: _Index, q: np.ndarray, box_m, depth_m: flo
 # ----------------------------------------------------------------------------- validation
 
 
+def _force_test(model, data, state: np.ndarray, obj_body: int, oa: int, pos0: np.ndarray,
+                quat0: np.ndarray, cfg: ValidationConfig, unit: float = 1.0
+                ) -> tuple[dict[str, DirectionResult], bool]:
+    """The six-direction force test from the squeezed ``state`` (mjSTATE_INTEGRATION): per
+    direction a force ``force_per_mass * object_mass`` (N) on the object body for
+    ``force_duration`` s, checked ``force_checks`` times. ``oa`` is the object's free-joint
+    qpos address, ``pos0``/``quat0`` its planned pose (model units), ``unit`` metres per
+    model unit. Returns ``({direction: DirectionResult}, all finite)``."""
+    sig = mujoco.mjtState.mjSTATE_INTEGRATION
+    force = cfg.force_per_mass * cfg.object_mass
+    nsteps = int(round(cfg.force_duration / cfg.timestep))
+    checks = max(1, min(int(cfg.force_checks), nsteps))
+    results = {}
+    stable = True
+    for name in DIRECTIONS:
+        mujoco.mj_setState(model, data, state, sig)
+        data.xfrc_applied[:] = 0.0
+        data.xfrc_applied[obj_body, :3] = force * np.array(_DIR_VECTORS[name])
+        # the worst pose over the checks: DexGraspBench stops at the first failed one, so a
+        # direction fails if any check is out of bounds (we go on to report the worst)
+        disp = ang = 0.0
+        done = 0
+        for k in range(1, checks + 1):
+            n = (nsteps * k) // checks - done
+            done += n
+            mujoco.mj_step(model, data, nstep=max(n, 1))
+            p, qt = data.qpos[oa:oa + 3], data.qpos[oa + 3:oa + 7]
+            ok = bool(np.all(np.isfinite(p)) and np.all(np.isfinite(qt)))
+            if not ok:
+                disp = ang = math.inf
+                break
+            disp = max(disp, float(np.linalg.norm(p - pos0)) * unit)
+            ang = max(ang, _rotation_angle_deg(qt, quat0))
+        stable &= ok
+        results[name] = DirectionResult(
+            passed=bool(ok and disp < cfg.max_displacement_m and ang < cfg.max_rotation_deg),
+            displacement=disp, rotation=ang)
+    return results, stable
+
+
 def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
     """Runs the hold test on a model made by :func:`hand_mjcf` (free object). Needs only
     mujoco and numpy (so it is cheap to run in worker processes)."""
@@ -531,33 +578,8 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
     mujoco.mj_getState(model, data, state, sig)
     stable = bool(np.all(np.isfinite(state)))
 
-    force = cfg.force_per_mass * cfg.object_mass
-    nsteps = int(round(cfg.force_duration / cfg.timestep))
-    checks = max(1, min(int(cfg.force_checks), nsteps))
-    results = {}
-    for name in DIRECTIONS:
-        mujoco.mj_setState(model, data, state, sig)
-        data.xfrc_applied[:] = 0.0
-        data.xfrc_applied[idx.obj_body, :3] = force * np.array(_DIR_VECTORS[name])
-        # the worst pose over the checks: DexGraspBench stops at the first failed one, so a
-        # direction fails if any check is out of bounds (we go on to report the worst)
-        disp = ang = 0.0
-        done = 0
-        for k in range(1, checks + 1):
-            n = (nsteps * k) // checks - done
-            done += n
-            mujoco.mj_step(model, data, nstep=max(n, 1))
-            p, qt = data.qpos[oa:oa + 3], data.qpos[oa + 3:oa + 7]
-            ok = bool(np.all(np.isfinite(p)) and np.all(np.isfinite(qt)))
-            if not ok:
-                disp = ang = math.inf
-                break
-            disp = max(disp, float(np.linalg.norm(p - pos_m)))
-            ang = max(ang, _rotation_angle_deg(qt, quat0))
-        stable &= ok
-        results[name] = DirectionResult(
-            passed=bool(ok and disp < cfg.max_displacement_m and ang < cfg.max_rotation_deg),
-            displacement=disp, rotation=ang)
+    results, ok = _force_test(model, data, state, idx.obj_body, oa, pos_m, quat0, cfg)
+    stable &= ok
     stable &= not any(w.number for w in data.warning)
     return ValidationResult(
         success=all(r.passed for r in results.values()),
@@ -573,26 +595,551 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
     )
 
 
-def _job(hand, box, q, config: ValidationConfig):
-    """(xml, q, box in metres, config): a picklable job made only of builtins/numpy."""
-    size, pos, rot = _box_arrays(box)
-    xml = hand_mjcf(hand, box, q=q, free_object=True, config=config)
-    return xml, _np(q), (size * INCH, pos * INCH, rot), config
+
+
+# ----------------------------------------------------------------------------- any hand, any object
+#
+# A hand read from a model (``hand.info.model_path``) and any object kind go through a scene
+# built with ``mujoco.MjSpec``: the user's own MJCF (or, for the built-in hand with an object
+# that is not a box, :func:`hand_mjcf`'s text), the protocol's options, and the object body.
+# The grasp is reached through the model's own actuators. The built-in hand with a box keeps
+# the MJCF text path above (its numbers are the reference of tests/test_physics.py).
+
+#: MuJoCo geom type of each primitive ``ObjectGeometry.kind``.
+_PRIMITIVES = {
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
+    "ellipsoid": mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+}
+_FAR = 10.0  # model units: distmax of the fingertip-object distance queries
+
+
+class HandDesc(NamedTuple):
+    """How a genome maps onto an MJCF model (builtins only: picklable, cheap to send).
+
+    Attributes:
+        source: ``("file", path)`` of the user's MJCF or ``("xml", text)``.
+        root_body: the body whose frame is the hand frame (``None``: the world).
+        joint_names: ``[F][J]`` MJCF joint per genome entry (``None``: padding).
+        fingertip_names: ``[F]`` fingertip geom, site or body names.
+        couplings: ``(finger, joint, source, scale, offset)`` tuples.
+        fixed_joints: ``(name, angle)`` of the hinge joints held and not searched.
+        model_unit: metres per model length unit.
+    """
+
+    source: tuple[str, str]
+    root_body: str | None
+    joint_names: tuple[tuple[str | None, ...], ...]
+    fingertip_names: tuple[str, ...]
+    couplings: tuple[tuple[int, int, int, float, float], ...] = ()
+    fixed_joints: tuple[tuple[str, float], ...] = ()
+    model_unit: float = 1.0
+
+
+def hand_desc(hand, config: ValidationConfig | None = None) -> HandDesc:
+    """:class:`HandDesc` of ``hand``: its own model when ``hand.info.model_path`` is set,
+    else the built-in chain of :func:`hand_mjcf` (joints ``f{i}_j{j}``, tips ``f{i}_tip``)."""
+    info = hand.info
+    if info.model_path:
+        return HandDesc(
+            source=("file", str(info.model_path)), root_body=info.root_body,
+            joint_names=tuple(tuple(r) for r in info.joint_names),
+            fingertip_names=tuple(info.fingertip_names),
+            couplings=tuple((c.finger, c.joint, c.source, float(c.scale), float(c.offset))
+                            for c in info.couplings),
+            fixed_joints=tuple((n, float(a)) for n, a in info.fixed_joints),
+            model_unit=float(info.model_unit))
+    F, J = np.shape(hand.lower)
+    return HandDesc(source=("xml", hand_mjcf(hand, None, config=config)), root_body="hand",
+                    joint_names=tuple(tuple(f"f{i}_j{j}" for j in range(J)) for i in range(F)),
+                    fingertip_names=tuple(f"f{i}_tip" for i in range(F)))
+
+
+def _joint_map(desc_or_info, q) -> dict[str, float]:
+    """``{joint name: angle}`` of genome ``q`` [F, J] under ``joint_names``, ``couplings``
+    and ``fixed_joints`` of a :class:`HandDesc` or ``HandInfo``."""
+    q = _np(q).reshape(len(desc_or_info.joint_names), -1)
+    out = {n: float(a) for n, a in desc_or_info.fixed_joints}
+    for f, row in enumerate(desc_or_info.joint_names):
+        for j, name in enumerate(row):
+            if name is not None:
+                out[name] = float(q[f, j])
+    for c in desc_or_info.couplings:
+        f, j, s, scale, offset = (c if isinstance(c, tuple) else
+                                  (c.finger, c.joint, c.source, c.scale, c.offset))
+        name = desc_or_info.joint_names[f][j]
+        if name is not None:
+            out[name] = float(offset + scale * q[f, s])
+    return out
+
+
+def joint_targets(hand, q) -> dict[str, float]:
+    """``{MJCF joint name: angle}`` (rad) of genome ``q`` [F, J] from ``hand.info``: every
+    named joint takes its entry, a coupled joint ``offset + scale * q[f, source]``, the
+    fixed joints their angle. Padding entries (name ``None``) are left out."""
+    return _joint_map(hand.info, q)
+
+
+def _object_record(geometry, scale: float) -> dict[str, Any]:
+    """An :class:`~jaxgrasp.objects.ObjectGeometry` as builtins/numpy in model units
+    (``scale`` model units per inch): kind, dims, pose (hand frame), pieces in the object
+    frame, volume."""
+    pos = _np(geometry.position).reshape(3)
+    rot = _np(geometry.rotation).reshape(3, 3)
+    return {
+        "kind": geometry.kind,
+        "dims": {k: _np(v) * scale for k, v in dict(geometry.dims).items()},
+        "position": pos * scale, "rotation": rot,
+        "pieces": [((_np(p).reshape(-1, 3) - pos) @ rot) * scale for p in geometry.pieces],
+        "volume": None if geometry.volume is None else float(geometry.volume) * scale**3,
+    }
+
+
+def _primitive_size(kind: str, dims: dict) -> np.ndarray:
+    """MuJoCo ``size`` of a primitive from ``ObjectGeometry.dims`` (same length unit)."""
+    if kind == "box":
+        return _np(dims["size"]).reshape(3) / 2
+    if kind == "sphere":
+        return np.array([float(dims["radius"]), 0.0, 0.0])
+    if kind in ("cylinder", "capsule"):
+        return np.array([float(dims["radius"]), float(dims["height"]) / 2, 0.0])
+    if kind == "ellipsoid":
+        return _np(dims["radii"]).reshape(3)
+    raise ValueError(f"unknown object kind {kind!r}; known: {sorted(_PRIMITIVES)} and 'mesh'")
+
+
+def _volume(rec: dict) -> float:
+    """The object's volume (model units^3): ``rec["volume"]`` when given, else from the
+    primitive's dims or the convex hulls of the pieces."""
+    if rec["volume"]:
+        return float(rec["volume"])
+    kind, s = rec["kind"], None if rec["kind"] == "mesh" else _primitive_size(rec["kind"],
+                                                                               rec["dims"])
+    if kind == "box":
+        return float(8 * np.prod(s))
+    if kind == "sphere":
+        return 4 / 3 * math.pi * s[0] ** 3
+    if kind == "cylinder":
+        return math.pi * s[0] ** 2 * 2 * s[1]
+    if kind == "capsule":
+        return math.pi * s[0] ** 2 * 2 * s[1] + 4 / 3 * math.pi * s[0] ** 3
+    if kind == "ellipsoid":
+        return 4 / 3 * math.pi * float(np.prod(s))
+    from scipy.spatial import ConvexHull
+
+    return float(sum(ConvexHull(p).volume for p in rec["pieces"]))
+
+
+def _add_object(spec: mujoco.MjSpec, rec: dict, pos: np.ndarray, quat: np.ndarray,
+                cfg: ValidationConfig, free: bool, contype: int, priority: int) -> None:
+    """Adds body ``object`` at world pose ``(pos, quat)``: a primitive geom of its kind or
+    one mesh geom per convex piece (assets ``object_piece{k}`` from the vertex arrays), a
+    free joint ``object_free`` (if ``free``); density = ``object_mass / volume``; contact
+    values of the protocol with ``priority`` above the hand's, so they are the contacts'."""
+    body = spec.worldbody.add_body(name=OBJECT_BODY, pos=pos, quat=quat)
+    if free:
+        body.add_freejoint(name="object_free")
+    density = cfg.object_mass / _volume(rec)
+    sl, st = cfg.friction
+    common = dict(density=density, condim=4, friction=[sl, st, 0.0001],
+                  solref=list(cfg.solref), solimp=list(cfg.solimp), contype=contype,
+                  conaffinity=contype, priority=priority)
+    if rec["kind"] == "mesh":
+        if not rec["pieces"]:
+            raise ValueError("a mesh object needs convex pieces (ObjectGeometry.pieces)")
+        for k, piece in enumerate(rec["pieces"]):
+            spec.add_mesh(name=f"object_piece{k}", uservert=piece.ravel().tolist())
+            body.add_geom(name=f"{OBJECT_BODY}_{k}", type=mujoco.mjtGeom.mjGEOM_MESH,
+                          meshname=f"object_piece{k}", **common)
+    else:
+        body.add_geom(name=OBJECT_BODY, type=_PRIMITIVES[rec["kind"]],
+                      size=_primitive_size(rec["kind"], rec["dims"]), **common)
+
+
+def _spec(desc: HandDesc) -> mujoco.MjSpec:
+    kind, value = desc.source
+    return mujoco.MjSpec.from_file(value) if kind == "file" else mujoco.MjSpec.from_string(value)
+
+
+def _fix_root(spec: mujoco.MjSpec) -> None:
+    """Deletes every free joint of the hand's model: the hand is fixed in the world."""
+    for joint in list(spec.joints):
+        if joint.type == mujoco.mjtJoint.mjJNT_FREE:
+            spec.delete(joint)
+
+
+def _set_joints(model, data, angles: dict[str, float]) -> None:
+    for name, a in angles.items():
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if jid < 0:
+            raise ValueError(f"joint {name!r} not in the model")
+        data.qpos[model.jnt_qposadr[jid]] = a
+
+
+def _root_pose(model, data, root_body: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """World (position, rotation [3, 3]) of ``root_body`` in ``data`` (after kinematics)."""
+    if root_body is None:
+        return np.zeros(3), np.eye(3)
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root_body)
+    if bid < 0:
+        raise ValueError(f"root body {root_body!r} not in the model")
+    return data.xpos[bid].copy(), data.xmat[bid].reshape(3, 3).copy()
+
+
+def scene_spec(desc: HandDesc, obj_rec: dict | None = None, angles: dict | None = None, *,
+               free_object: bool = True, config: ValidationConfig | None = None
+               ) -> mujoco.MjSpec:
+    """The hold test's scene as an ``MjSpec``: the hand's model with its free joints
+    removed, the protocol's options (timestep, no gravity, implicitfast, elliptic cone,
+    impratio) and, with ``obj_rec`` (:func:`_object_record`), the object placed at the hand
+    root body's world pose (joints at ``angles``, others at ``qpos0``) composed with its pose
+    in the hand frame."""
+    cfg = config or ValidationConfig()
+    spec = _spec(desc)
+    _fix_root(spec)
+    spec.option.timestep = cfg.timestep
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = cfg.impratio
+    if obj_rec is None:
+        return spec
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    _set_joints(model, data, angles or {})
+    mujoco.mj_kinematics(model, data)
+    t, r = _root_pose(model, data, desc.root_body)
+    hand_geoms = [g for g in range(model.ngeom)
+                  if model.geom_contype[g] or model.geom_conaffinity[g]]
+    bits = 0
+    for g in hand_geoms:
+        bits |= int(model.geom_contype[g]) | int(model.geom_conaffinity[g])
+    priority = 1 + max([int(model.geom_priority[g]) for g in hand_geoms], default=0)
+    _add_object(spec, obj_rec, t + r @ obj_rec["position"], _quat(r @ obj_rec["rotation"]),
+                cfg, free_object, bits or 1, priority)
+    return spec
+
+
+class _Finger(NamedTuple):
+    independent: list[int]       # genome entries searched (named, not coupled)
+    dofs: list[list[tuple[int, float]]]  # per independent entry: (dof, weight) of the
+    #                                      joints it moves (itself 1, coupled joints scale)
+    tip_geoms: list[int]         # collision geoms of the fingertip
+    tip_body: int
+
+
+class _Scene(NamedTuple):
+    """Look-ups into a scene made by :func:`scene_spec` (from names, never assumed)."""
+
+    fingers: list[_Finger]
+    geom_finger: np.ndarray      # [ngeom] finger of each geom, -1 palm / object
+    hand_geoms: list[int]        # collision geoms of the hand
+    obj_geoms: list[int]
+    obj_body: int
+    obj_qadr: int                # -1 if the object has no free joint
+    actuators: list[tuple[int, list[tuple[str, float]]]]  # (id, [(joint, coef)])
+    ranges: dict[str, tuple[float, float]]  # limited joints' ranges
+
+
+def _id(model, kind, name: str) -> int:
+    return mujoco.mj_name2id(model, kind, name)
+
+
+def _subtree(model, body: int) -> set[int]:
+    out = {body}
+    for b in range(body + 1, model.nbody):  # bodies are numbered parents first
+        if model.body_parentid[b] in out:
+            out.add(b)
+    return out
+
+
+def _tip_geoms(model, name: str, collide: set[int]) -> tuple[list[int], int]:
+    """(collision geoms, body) of a fingertip named as a geom, a site or a body."""
+    g = _id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+    if g >= 0:
+        return [g], int(model.geom_bodyid[g])
+    s = _id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    b = int(model.site_bodyid[s]) if s >= 0 else _id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if b < 0:
+        raise ValueError(f"fingertip {name!r} is no geom, site or body of the model")
+    geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == b and g in collide]
+    if not geoms:
+        raise ValueError(f"fingertip {name!r}: its body has no collision geom")
+    return geoms, b
+
+
+def _scene_index(model, desc: HandDesc) -> _Scene:
+    obj_body = _id(model, mujoco.mjtObj.mjOBJ_BODY, OBJECT_BODY)
+    obj_geoms = [g for g in range(model.ngeom) if obj_body >= 0 and model.geom_bodyid[g]
+                 == obj_body]
+    hand_geoms = [g for g in range(model.ngeom) if g not in obj_geoms
+                  and (model.geom_contype[g] or model.geom_conaffinity[g])]
+    collide = set(hand_geoms)
+    jid = lambda n: _id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
+    coupled = {(c[0], c[1]): c for c in desc.couplings}
+    gf = -np.ones(model.ngeom, dtype=int)
+    fingers = []
+    for f, row in enumerate(desc.joint_names):
+        bodies: set[int] = set()
+        independent, dofs = [], []
+        for j, name in enumerate(row):
+            if name is None:
+                continue
+            if jid(name) < 0:
+                raise ValueError(f"joint {name!r} not in the model")
+            bodies |= _subtree(model, int(model.jnt_bodyid[jid(name)]))
+            if (f, j) in coupled:
+                continue
+            cols = [(int(model.jnt_dofadr[jid(name)]), 1.0)]
+            for c in desc.couplings:
+                if c[0] == f and c[2] == j and row[c[1]] is not None:
+                    cols.append((int(model.jnt_dofadr[jid(row[c[1]])]), float(c[3])))
+            independent.append(j)
+            dofs.append(cols)
+        for g in hand_geoms:
+            if gf[g] < 0 and model.geom_bodyid[g] in bodies:
+                gf[g] = f
+        tips, tip_body = _tip_geoms(model, desc.fingertip_names[f], collide)
+        fingers.append(_Finger(independent, dofs, tips, tip_body))
+    actuators = []
+    for a in range(model.nu):
+        kind, target = model.actuator_trntype[a], int(model.actuator_trnid[a, 0])
+        if kind == mujoco.mjtTrn.mjTRN_JOINT:
+            actuators.append((a, [(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT,
+                                                     target), 1.0)]))
+        elif kind == mujoco.mjtTrn.mjTRN_TENDON:
+            adr, num = model.tendon_adr[target], model.tendon_num[target]
+            terms = [(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT,
+                                        int(model.wrap_objid[w])), float(model.wrap_prm[w]))
+                     for w in range(adr, adr + num)
+                     if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT]
+            actuators.append((a, terms))
+    ranges = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j):
+              (float(model.jnt_range[j, 0]), float(model.jnt_range[j, 1]))
+              for j in range(model.njnt) if model.jnt_limited[j]}
+    fj = _id(model, mujoco.mjtObj.mjOBJ_JOINT, "object_free")
+    return _Scene(fingers, gf, hand_geoms, obj_geoms, obj_body,
+                  int(model.jnt_qposadr[fj]) if fj >= 0 else -1, actuators, ranges)
+
+
+def _ctrl(model, sc: _Scene, angles: dict[str, float]) -> np.ndarray:
+    """Actuator targets ``[nu]`` of the joint angles: a joint actuator its joint's angle, a
+    tendon actuator ``sum coef * q`` (joints not in ``angles`` at ``qpos0``), clipped to
+    ``ctrlrange``."""
+    ctrl = np.zeros(model.nu)
+    for a, terms in sc.actuators:
+        v = 0.0
+        for name, coef in terms:
+            if name in angles:
+                q = angles[name]
+            else:
+                q = model.qpos0[model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, name)]]
+            v += coef * q
+        ctrl[a] = v
+    lim = model.actuator_ctrllimited.astype(bool)
+    ctrl[lim] = np.clip(ctrl[lim], model.actuator_ctrlrange[lim, 0],
+                        model.actuator_ctrlrange[lim, 1])
+    return ctrl
+
+
+def _nearest(model, data, geoms1, geoms2, distmax: float = _FAR
+             ) -> tuple[float, np.ndarray, int]:
+    """(signed distance, fromto [6], geom of ``geoms1``) of the closest pair."""
+    best = (math.inf, np.zeros(6), -1)
+    ft = np.zeros(6)
+    for g1 in geoms1:
+        for g2 in geoms2:
+            d = mujoco.mj_geomDistance(model, data, int(g1), int(g2), distmax, ft)
+            if d < best[0]:
+                best = (d, ft.copy(), int(g1))
+    return best
+
+
+def _finger_step(model, data, sc: _Scene, f: int, row: np.ndarray, depth: float,
+                 damping: float = 1e-3) -> np.ndarray:
+    """Genome row ``row`` [J] of finger ``f`` after a damped-least-squares step moving its
+    fingertip's nearest point ``depth`` (model units) towards the object's nearest point
+    (mj_geomDistance), over the finger's independent joints (a coupled joint adds
+    ``scale *`` its Jacobian column to its source's). ``data`` holds the pose (kinematics)."""
+    fg = sc.fingers[f]
+    d, ft, g = _nearest(model, data, fg.tip_geoms, sc.obj_geoms)
+    point = ft[:3].copy()
+    v = (ft[3:] - ft[:3]) * (1.0 if d >= 0 else -1.0)
+    if g < 0 or not np.isfinite(d) or np.linalg.norm(v) < 1e-12:  # touching or far: centre
+        point = data.geom_xpos[fg.tip_geoms[0]].copy()
+        v = data.xipos[sc.obj_body] - point
+    n = v / max(np.linalg.norm(v), 1e-12)
+    jacp = np.zeros((3, model.nv))
+    mujoco.mj_jac(model, data, jacp, None, point, int(fg.tip_body))
+    out = row.copy()
+    if not fg.independent:
+        return out
+    Jf = np.stack([sum(w * jacp[:, dof] for dof, w in cols) for cols in fg.dofs], axis=1)
+    dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + damping**2 * np.eye(3), depth * n)
+    out[fg.independent] += dq
+    return out
+
+
+def _clip_genome(desc: HandDesc, sc: _Scene, q: np.ndarray) -> np.ndarray:
+    """``q`` with every named, independent entry clipped to its joint's range."""
+    out = q.copy()
+    for f, row in enumerate(desc.joint_names):
+        for j in sc.fingers[f].independent:
+            lo, hi = sc.ranges.get(row[j], (-math.inf, math.inf))
+            out[f, j] = min(max(out[f, j], lo), hi)
+    return out
+
+
+def _model_contacts(model, data, sc: _Scene) -> tuple[float, float, set[int]]:
+    """(max hand-object penetration, max penetration between different fingers, fingers
+    touching the object), model units, from data.contact."""
+    ho = hh = 0.0
+    fingers: set[int] = set()
+    obj = set(sc.obj_geoms)
+    for c in data.contact[: data.ncon]:
+        g1, g2 = int(c.geom1), int(c.geom2)
+        f1, f2 = sc.geom_finger[g1], sc.geom_finger[g2]
+        if (g1 in obj) != (g2 in obj):
+            ho = max(ho, -c.dist)
+            if max(f1, f2) >= 0:
+                fingers.add(int(max(f1, f2)))
+        elif f1 >= 0 and f2 >= 0 and f1 != f2:
+            hh = max(hh, -c.dist)
+    return ho, hh, fingers
+
+
+def _model_fingers_near(model, data, sc: _Scene, tol: float) -> int:
+    n = 0
+    for f in range(len(sc.fingers)):
+        geoms = [g for g in sc.hand_geoms if sc.geom_finger[g] == f]
+        n += bool(geoms) and _nearest(model, data, geoms, sc.obj_geoms, tol + 0.01)[0] <= tol
+    return n
+
+
+class ModelJob(NamedTuple):
+    """A picklable hold-test job for any hand and object (no JAX arrays)."""
+
+    desc: HandDesc
+    q: np.ndarray        # [F, J] genome, rad
+    obj: dict            # _object_record, model units
+    config: ValidationConfig
+
+
+def model_from_hand(hand, obj=None, q=None, *, free_object: bool = True,
+                    config: ValidationConfig | None = None) -> mujoco.MjModel:
+    """Compiled hold-test scene of ``hand`` (its own MJCF when ``hand.info.model_path`` is
+    set) and, if given, ``obj`` (anything with ``geometry()``), placed as planned for the
+    joint angles ``q`` [F, J] (rad; they matter only through the joints above the root)."""
+    desc = hand_desc(hand, config)
+    F, J = len(desc.joint_names), max((len(r) for r in desc.joint_names), default=0)
+    q0 = np.zeros((F, J)) if q is None else _np(q).reshape(F, J)
+    rec = None if obj is None else _object_record(obj.geometry(), INCH / desc.model_unit)
+    return scene_spec(desc, rec, _joint_map(desc, q0), free_object=free_object,
+                      config=config).compile()
+
+
+def posed_data(model: mujoco.MjModel, hand, q) -> mujoco.MjData:
+    """``MjData`` of ``model`` (:func:`model_from_hand`) with the hand's joints at genome
+    ``q`` [F, J] (:func:`joint_targets`), the actuators' targets set, after mj_forward."""
+    desc = hand_desc(hand)
+    data = mujoco.MjData(model)
+    angles = _joint_map(desc, q)
+    _set_joints(model, data, angles)
+    data.ctrl[:] = _ctrl(model, _scene_index(model, desc), angles)
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def _simulate_model(job: ModelJob) -> ValidationResult:
+    """The hold test on a scene of :func:`scene_spec` (any hand, any object)."""
+    desc, cfg = job.desc, job.config
+    unit = desc.model_unit
+    per_inch = INCH / unit  # model units per inch
+    q = _np(job.q).reshape(len(desc.joint_names), -1)
+    model = scene_spec(desc, job.obj, _joint_map(desc, q), config=cfg).compile()
+    data = mujoco.MjData(model)
+    sc = _scene_index(model, desc)
+    oa = sc.obj_qadr
+    pos0 = model.qpos0[oa:oa + 3].copy()
+    quat0 = model.qpos0[oa + 3:oa + 7].copy()
+
+    def pose(genome):  # hand at genome (and holding it), object at its planned pose
+        mujoco.mj_resetData(model, data)
+        angles = _joint_map(desc, genome)
+        _set_joints(model, data, angles)
+        data.ctrl[:] = _ctrl(model, sc, angles)
+        mujoco.mj_forward(model, data)
+
+    def stepped(depth):
+        return _clip_genome(desc, sc, np.stack(
+            [_finger_step(model, data, sc, f, q[f], depth) for f in range(len(sc.fingers))]))
+
+    pose(q)
+    ho0, hh0, _ = _model_contacts(model, data, sc)
+    tol = cfg.contact_tolerance * per_inch
+    near0 = _model_fingers_near(model, data, sc, tol)
+    target = stepped(cfg.squeeze_depth * per_inch)
+    pregrasp = stepped(-cfg.pregrasp_distance * per_inch)
+
+    pose(pregrasp)
+    for start, end in ((pregrasp, q), (q, target)):
+        for k in range(1, cfg.squeeze_waypoints + 1):
+            g = start + (end - start) * k / cfg.squeeze_waypoints
+            data.ctrl[:] = _ctrl(model, sc, _joint_map(desc, g))
+            mujoco.mj_step(model, data, nstep=cfg.squeeze_substeps)
+    mujoco.mj_forward(model, data)
+    ho1, _, _ = _model_contacts(model, data, sc)
+    near1 = _model_fingers_near(model, data, sc, tol)
+    squeeze_disp = float(np.linalg.norm(data.qpos[oa:oa + 3] - pos0)) * unit
+    sig = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(model, sig))
+    mujoco.mj_getState(model, data, state, sig)
+    stable = bool(np.all(np.isfinite(state)))
+    results, ok = _force_test(model, data, state, sc.obj_body, oa, pos0, quat0, cfg, unit)
+    stable &= ok and not any(w.number for w in data.warning)
+    return ValidationResult(
+        success=all(r.passed for r in results.values()),
+        directions=results,
+        max_penetration=ho0 / per_inch,
+        max_penetration_squeezed=ho1 / per_inch,
+        hand_hand_penetration=hh0 / per_inch,
+        fingers_in_contact=int(near1),
+        fingers_in_contact_grasp=int(near0),
+        squeeze_displacement=squeeze_disp,
+        squeeze_targets=target.tolist(),
+        stable=stable,
+    )
+
+
+def _job(hand, obj, q, config: ValidationConfig):
+    """A picklable job made only of builtins/numpy: ``(xml, q, box in metres, config)`` for
+    the built-in hand with a box (the MJCF text path), else a :class:`ModelJob`."""
+    geometry = obj.geometry()
+    if not hand.info.model_path and geometry.kind == "box":
+        size, pos, rot = _box_arrays(obj)
+        xml = hand_mjcf(hand, obj, q=q, free_object=True, config=config)
+        return xml, _np(q), (size * INCH, pos * INCH, rot), config
+    desc = hand_desc(hand, config)
+    return ModelJob(desc, _np(q), _object_record(geometry, INCH / desc.model_unit), config)
 
 
 def _run_job(job) -> ValidationResult:
-    return _simulate(*job)
+    return _simulate_model(job) if isinstance(job, ModelJob) else _simulate(*job)
 
 
-def validate_grasp(hand, box, q, config: ValidationConfig | None = None) -> ValidationResult:
-    """The hold test (docs/physics.md) for one grasp: ``q`` [F, J] rad, ``box`` in inches
-    (hand frame). Returns a :class:`ValidationResult` (``.to_dict()`` for JSON)."""
-    return _run_job(_job(hand, box, q, config or ValidationConfig()))
+def validate_grasp(hand, obj, q, config: ValidationConfig | None = None) -> ValidationResult:
+    """The hold test (docs/physics.md) for one grasp: ``q`` [F, J] rad (the genome), ``obj``
+    anything with ``geometry()`` (inches, hand frame). A hand with ``info.model_path`` is
+    simulated in its own MJCF through its own actuators. Returns a
+    :class:`ValidationResult` (``.to_dict()`` for JSON)."""
+    return _run_job(_job(hand, obj, q, config or ValidationConfig()))
 
 
 def validate_many(grasps: Sequence[tuple[Any, Any, Any]], processes: int | None = None,
                   config: ValidationConfig | None = None) -> list[ValidationResult]:
-    """Hold test for many ``(hand, box, q)`` grasps on a pool of CPU MuJoCo processes
+    """Hold test for many ``(hand, object, q)`` grasps on a pool of CPU MuJoCo processes
     (``processes`` defaults to the CPU count; 1 runs in this process). Workers are
     started with "spawn" (this process has JAX threads; fork is unsafe)."""
     cfg = config or ValidationConfig()
