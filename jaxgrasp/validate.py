@@ -22,7 +22,8 @@ import numpy as np
 if TYPE_CHECKING:  # the physics needs mujoco (the physics extra): imported where it is used
     from jaxgrasp.physics import ValidationConfig, ValidationResult
 
-__all__ = ["GraspFileError", "load_grasp", "validate_result", "main"]
+__all__ = ["GraspFileError", "load_grasp", "object_from_record", "RecordedShape",
+           "validate_result", "main"]
 
 
 class GraspFileError(ValueError):
@@ -61,48 +62,144 @@ def _read(source: str | Path | dict) -> dict:
 
 
 def load_grasp(source: str | Path | dict):
-    """``(hand, box, q)`` from a RESULT.json path or its parsed dict.
+    """``(hand, object, q)`` from a RESULT.json path or its parsed dict.
 
-    Reads ``joint_angles`` [F][J] (rad), ``object`` {type "box", size [3] (full side
-    lengths, in), position [3] (in, hand frame), rotation 3x3 (hand-from-object; identity if
-    absent)} and ``hand`` (a name for ``jaxgrasp.hands.get_hand``; "salisbury" if absent).
+    Reads ``hand`` (a name for ``jaxgrasp.hands.get_hand``, "salisbury" if absent; or
+    ``{"name", "model_path", "fingertips"}`` of a hand read from its MJCF, rebuilt with
+    ``jaxgrasp.mjcf.from_mjcf``), ``joint_angles`` [F][J] (rad; or ``joints`` {MJCF joint
+    name: angle}) and ``object`` ({type "box", size [3] (full side lengths, in), position
+    [3] (in, hand frame), rotation 3x3 (hand-from-object; identity if absent)}, or another
+    kind, see :func:`object_from_record`).
 
     Raises:
         GraspFileError: with a one-line message on any missing or malformed field.
     """
-    from jaxgrasp.hands import get_hand
-    from jaxgrasp.objects import Box
-
     data = _read(source)
-    name = data.get("hand", "salisbury")
-    if isinstance(name, dict):  # tolerate {"name": ...}
-        name = name.get("name", "salisbury")
-    if not isinstance(name, str):
-        raise GraspFileError("'hand' must be a hand name (string)")
-    try:
-        hand = get_hand(name)
-    except ValueError as e:
-        raise GraspFileError(str(e)) from None
-    F, J = hand.lower.shape
-    if "joint_angles" not in data:
-        raise GraspFileError("missing field 'joint_angles'")
-    q = _array(data["joint_angles"], (F, J), "'joint_angles'")
+    hand = _hand_from_record(data.get("hand", "salisbury"))
+    q = _joint_angles(data, hand)
     obj = data.get("object")
     if not isinstance(obj, dict):
         raise GraspFileError("missing or malformed field 'object' (expected an object)")
-    if obj.get("type", "box") != "box":
-        raise GraspFileError(f"object type {obj.get('type')!r} not supported (only 'box')")
-    for key in ("size", "position"):
-        if key not in obj:
-            raise GraspFileError(f"missing field 'object.{key}'")
-    size = _array(obj["size"], (3,), "'object.size'")
+    return hand, object_from_record(obj), q
+
+
+def _hand_from_record(record):
+    """A built-in hand by name, or a hand read from ``record["model_path"]``."""
+    from jaxgrasp.hands import get_hand
+
+    if isinstance(record, dict) and record.get("model_path"):
+        return _model_hand(record)
+    name = record.get("name", "salisbury") if isinstance(record, dict) else record
+    if not isinstance(name, str):
+        raise GraspFileError("'hand' must be a hand name (string)")
+    try:
+        return get_hand(name)
+    except ValueError as e:
+        raise GraspFileError(str(e)) from None
+
+
+def _model_hand(record: dict):
+    """Seam: the hand of a result.json that records ``hand.model_path`` (and the
+    ``fingertips`` it was read with), rebuilt by ``jaxgrasp.mjcf.from_mjcf``."""
+    path = Path(str(record["model_path"]))
+    if not path.is_file():
+        raise GraspFileError(f"hand model {path}: no such file")
+    try:
+        from jaxgrasp.mjcf import from_mjcf
+    except ModuleNotFoundError:
+        raise GraspFileError("a hand read from a model needs jaxgrasp.mjcf") from None
+    try:
+        return from_mjcf(str(path), fingertips=record.get("fingertips"))
+    except ValueError as e:
+        raise GraspFileError(f"hand model {path}: {e}") from None
+
+
+def _joint_angles(data: dict, hand) -> np.ndarray:
+    """``[F, J]`` from ``joint_angles``, or from ``joints`` {name: angle} through
+    ``hand.info.joint_names`` (padding and coupled entries 0)."""
+    F, J = hand.lower.shape
+    if "joint_angles" in data:
+        return _array(data["joint_angles"], (F, J), "'joint_angles'")
+    joints = data.get("joints")
+    if not isinstance(joints, dict):
+        raise GraspFileError("missing field 'joint_angles'")
+    coupled = {(c.finger, c.joint) for c in hand.info.couplings}
+    q = np.zeros((F, J))
+    for f, row in enumerate(hand.info.joint_names):
+        for j, name in enumerate(row):
+            if name is None or (f, j) in coupled:
+                continue
+            if name not in joints:
+                raise GraspFileError(f"'joints' lacks joint {name!r}")
+            q[f, j] = _array(joints[name], (), f"'joints.{name}'")
+    return q
+
+
+class RecordedShape:
+    """A primitive rebuilt from a result.json record: only :meth:`geometry` (what the hold
+    test reads); the surface for pictures is left empty."""
+
+    def __init__(self, geometry):
+        self._geometry = geometry
+
+    def geometry(self):
+        return self._geometry
+
+
+_PRIMITIVE_DIMS = {"sphere": ("radius",), "cylinder": ("radius", "height"),
+                   "capsule": ("radius", "height"), "ellipsoid": ("radii",)}
+
+
+def object_from_record(obj: dict):
+    """Seam: the object of a result.json ``object`` record (inches, hand frame).
+
+    ``box``: a :class:`~jaxgrasp.objects.Box`. ``sphere`` (radius), ``cylinder`` and
+    ``capsule`` (radius, height), ``ellipsoid`` (radii [3]): a :class:`RecordedShape`.
+    ``mesh``: ``jaxgrasp.meshes.Mesh.from_record(obj)`` where that exists.
+
+    Raises:
+        GraspFileError: on a missing or malformed field or an unknown kind.
+    """
+    from jaxgrasp.objects import Box, ObjectGeometry
+
+    kind = obj.get("type", "box")
+    if obj.get("unit", "inch") not in ("inch", "in"):
+        raise GraspFileError(f"object unit {obj.get('unit')!r} not supported (only 'inch')")
+    if "position" not in obj:
+        raise GraspFileError("missing field 'object.position'")
     pos = _array(obj["position"], (3,), "'object.position'")
     rot = _array(obj.get("rotation", np.eye(3).tolist()), (3, 3), "'object.rotation'")
-    try:
-        box = Box(size=size, position=pos, rotation=rot)
-    except ValueError as e:
-        raise GraspFileError(f"invalid object: {e}") from None
-    return hand, box, q
+    if kind == "box":
+        if "size" not in obj:
+            raise GraspFileError("missing field 'object.size'")
+        size = _array(obj["size"], (3,), "'object.size'")
+        try:
+            return Box(size=size, position=pos, rotation=rot)
+        except ValueError as e:
+            raise GraspFileError(f"invalid object: {e}") from None
+    if kind in _PRIMITIVE_DIMS:
+        dims = {}
+        for key in _PRIMITIVE_DIMS[kind]:
+            if key not in obj:
+                raise GraspFileError(f"missing field 'object.{key}'")
+            dims[key] = _array(obj[key], (3,) if key == "radii" else (), f"'object.{key}'")
+            if np.any(dims[key] <= 0):
+                raise GraspFileError(f"invalid object: {key} must be > 0")
+        return RecordedShape(ObjectGeometry(kind, pos, rot, dims, np.zeros((0, 3)), [],
+                                            f"{kind} (from result.json)"))
+    if kind == "mesh":
+        try:
+            from jaxgrasp.meshes import Mesh
+        except ModuleNotFoundError:
+            raise GraspFileError("a mesh object needs jaxgrasp.meshes") from None
+        if not hasattr(Mesh, "from_record"):
+            raise GraspFileError("rebuilding a mesh object is not supported yet")
+        try:
+            return Mesh.from_record(obj)
+        except (KeyError, ValueError, OSError) as e:
+            raise GraspFileError(f"invalid mesh object: {e}") from None
+    raise GraspFileError(f"object type {kind!r} not supported (box, sphere, cylinder, "
+                         "capsule, ellipsoid, mesh)")
 
 
 def validate_result(source: str | Path | dict,
@@ -113,8 +210,8 @@ def validate_result(source: str | Path | dict,
     from jaxgrasp.physics import ValidationConfig, validate_grasp
 
     cfg = config or ValidationConfig()
-    hand, box, q = load_grasp(source)
-    res = validate_grasp(hand, box, q, cfg)
+    hand, obj, q = load_grasp(source)
+    res = validate_grasp(hand, obj, q, cfg)
     return _report(res, cfg)
 
 

@@ -394,3 +394,57 @@ def test_shadow_scene_fixed_wrist_and_object_pose():
     sc = P._scene_index(m, P.hand_desc(hand))
     assert sorted(set(sc.geom_finger[sc.hand_geoms]) - {-1}) == list(range(F))
     assert all(len(f.tip_geoms) >= 1 for f in sc.fingers)
+
+
+# ----------------------------------------------------------------------------- result.json
+def test_result_json_with_a_sphere_is_rebuilt_and_validated(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_physics import pinch
+
+    from jaxgrasp.validate import load_grasp, main
+
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({
+        "hand": {"name": "salisbury"}, "joint_angles": pinch().tolist(),
+        "object": {"type": "sphere", "radius": 0.5, "position": [0, 0, 2.6],
+                   "rotation": np.eye(3).tolist(), "unit": "inch"}}))
+    hand, obj, q = load_grasp(path)
+    g = obj.geometry()
+    assert g.kind == "sphere" and float(g.dims["radius"]) == 0.5
+    assert main([str(path)]) == 0  # the same grasp as test_salisbury_with_a_sphere_...
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"joint_angles": pinch().tolist(),
+                               "object": {"type": "torus", "position": [0, 0, 2]}}))
+    assert main([str(bad)]) == 2
+
+
+@needs_allegro
+def test_result_json_with_a_model_hand_uses_from_mjcf(tmp_path, monkeypatch):
+    """The seam: ``hand.model_path`` is rebuilt by ``jaxgrasp.mjcf.from_mjcf`` (stood in
+    here), the grasp read from ``joints`` {name: angle}."""
+    import sys
+    import types
+
+    from jaxgrasp.validate import load_grasp, validate_result
+
+    calls = []
+
+    def from_mjcf(path, fingertips=None):
+        calls.append((path, fingertips))
+        return allegro_hand()
+
+    monkeypatch.setitem(sys.modules, "jaxgrasp.mjcf", types.SimpleNamespace(from_mjcf=from_mjcf))
+    hand = allegro_hand()
+    joints = P.joint_targets(hand, ALLEGRO_CLOSED)
+    record = {"hand": {"name": "allegro", "model_path": str(ALLEGRO),
+                       "fingertips": list(hand.info.fingertip_names)},
+              "joints": joints,
+              "object": {"type": "capsule", "radius": 0.8, "height": 1.0,
+                         "position": [3.0, 0.0, 2.0], "unit": "inch"}}
+    h, obj, q = load_grasp(record)
+    assert calls == [(str(ALLEGRO), list(hand.info.fingertip_names))]
+    np.testing.assert_allclose(q, ALLEGRO_CLOSED)
+    rep = validate_result(record)
+    assert set(rep["directions"]) == set(P.DIRECTIONS) and "verdict" in rep
