@@ -53,6 +53,8 @@ __all__ = [
     "scene_spec",
     "model_from_hand",
     "posed_data",
+    "hand_geoms",
+    "root_pose",
 ]
 
 INCH = METRES_PER_INCH  # metres per inch
@@ -1016,6 +1018,21 @@ def _model_fingers_near(model, data, sc: _Scene, tol: float) -> int:
         geoms = [g for g in sc.hand_geoms if sc.geom_finger[g] == f]
         n += bool(geoms) and _nearest(model, data, geoms, sc.obj_geoms, tol + 0.01)[0] <= tol
     return n
+
+
+def hand_geoms(model: mujoco.MjModel, hand) -> list[tuple[int, int]]:
+    """``(geom id, finger)`` of every collision geom of the hand in ``model`` (a scene of
+    :func:`model_from_hand`): finger ``i`` when the geom's body is on finger ``i``'s chain
+    (the bodies of its joints and their descendants), ``-1`` for the palm and the rest."""
+    sc = _scene_index(model, hand_desc(hand))
+    return [(g, int(sc.geom_finger[g])) for g in sc.hand_geoms]
+
+
+def root_pose(model: mujoco.MjModel, data: mujoco.MjData, hand
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """World ``(position [3], rotation [3, 3])`` of the hand's root body in ``data`` (model
+    units): the hand frame of its arrays."""
+    return _root_pose(model, data, hand_desc(hand).root_body)
 
 
 class ModelJob(NamedTuple):

@@ -104,6 +104,54 @@ def _object_polygons(geometry):
     return verts, polys, np.array(normals)
 
 
+_MAX_OBJECT_FACES = 4000  # larger surfaces are decimated (vertex clustering) for drawing
+
+
+def _newell_normal(poly):
+    """Unit normal of a polygon ``[K, 3]`` (Newell's method; robust to degenerate corners)."""
+    c = poly.mean(axis=0)
+    n = np.cross(poly - c, np.roll(poly, -1, axis=0) - c).sum(axis=0)
+    return n / max(np.linalg.norm(n), 1e-12)
+
+
+def _triangles(faces):
+    """Polygons (index lists) as a ``[T, 3]`` triangle fan array."""
+    tris = [(f[0], f[k], f[k + 1]) for f in faces for k in range(1, len(f) - 1)]
+    return np.asarray(tris, dtype=int).reshape(-1, 3)
+
+
+def _decimate(verts, faces, max_faces=_MAX_OBJECT_FACES):
+    """``(vertices, triangles)`` of at most ``max_faces`` triangles: the surface's vertices
+    merged on ever coarser grids (vertex clustering) until few enough triangles remain."""
+    tris = _triangles(faces)
+    if len(tris) <= max_faces:
+        return verts, tris
+    lo = verts.min(axis=0)
+    span = max(float(np.max(verts.max(axis=0) - lo)), 1e-12)
+    for cells in (128, 96, 64, 48, 32, 24, 16, 12, 8, 6, 4):
+        keys = np.floor((verts - lo) / span * (cells - 1e-9)).astype(int)
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        new_v = np.zeros((inv.max() + 1, 3))
+        np.add.at(new_v, inv, verts)
+        new_v /= np.bincount(inv)[:, None]
+        t = inv[tris]
+        t = t[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])]
+        t = np.unique(t, axis=0)
+        if len(t) <= max_faces:
+            return new_v, t
+    return new_v, t
+
+
+def _surface_polygons(verts, faces, max_faces=_MAX_OBJECT_FACES):
+    """``(polygons, unit normals)`` of a surface (decimated above ``max_faces``)."""
+    verts = np.asarray(verts, float)
+    if sum(max(len(f) - 2, 1) for f in faces) > max_faces:
+        verts, faces = _decimate(verts, faces, max_faces)
+    polys = [verts[list(f)] for f in faces]
+    return polys, np.array([_newell_normal(p) for p in polys]).reshape(-1, 3)
+
+
 def _convex_hull_2d(points):
     """Counter-clockwise convex hull of ``[N, 2]`` points (Andrew's monotone chain)."""
     pts = sorted({(float(x), float(y)) for x, y in np.round(points, 9)})
@@ -233,15 +281,24 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
         feasible = feas_in
 
     # --- everything drawn, for the common limits
-    palm_margin = max(1.5 * float(link_r.max()), 0.6 * float(tip_r.max()), 0.25)
-    palm = _palm_polygon(bases, palm_margin)
-    extent_pts = [palm, bases, joints.reshape(-1, 3)]
+    model_geoms = _model_geoms(hand, q_arr)
+    if model_geoms is None:
+        palm_margin = max(1.5 * float(link_r.max()), 0.6 * float(tip_r.max()), 0.25)
+        palm = _palm_polygon(bases, palm_margin)
+        extent_pts = [palm, bases, joints.reshape(-1, 3)]
+    else:  # the model's own collision geoms; its palm among them
+        palm = None
+        extent_pts = [bases, joints.reshape(-1, 3)] + [g.vertices for g in model_geoms]
     extent_pts += [tips + r for r in (sph_r[:, None], -sph_r[:, None])]
     extent_pts += [tips + tip_r[:, None], tips - tip_r[:, None]]
     box_geom = None
     if box is not None:
         geometry = box.geometry()
-        box_geom = _object_polygons(geometry)
+        if geometry.kind == "box":
+            box_geom = _object_polygons(geometry)
+        else:
+            box_geom = (np.asarray(geometry.vertices, float).reshape(-1, 3),
+                        *_surface_polygons(geometry.vertices, geometry.faces))
         extent_pts.append(box_geom[0])
     allp = np.concatenate([np.asarray(p, float).reshape(-1, 3) for p in extent_pts])
     allp = allp[np.all(np.isfinite(allp), axis=1)]
@@ -264,7 +321,7 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
         ax.set_proj_type("ortho")
         ax.view_init(elev=elev, azim=azim)
         _draw_scene(ax, palm, box_geom, joints, tips, seg_a, seg_b, link_r, tip_r, sph_r,
-                    colors)
+                    colors, model_geoms)
         ax.set_xlim(center[0] - half, center[0] + half)
         ax.set_ylim(center[1] - half, center[1] + half)
         ax.set_zlim(center[2] - half, center[2] + half)
@@ -315,19 +372,50 @@ def plot_grasp(hand, q, box, sphere_radius=0.5, *, title=None, path=None, compon
     return fig
 
 
-def _draw_scene(ax, palm, box_geom, joints, tips, seg_a, seg_b, link_r, tip_r, sph_r, colors):
+def _model_geoms(hand, q):
+    """The posed collision geoms of a hand read from a model (``hand.info.model_path``), or
+    ``None`` for a hand built in code (drawn from its arrays; no mujoco needed)."""
+    info = getattr(hand, "info", None)
+    if not getattr(info, "model_path", None):
+        return None
+    from jaxgrasp.model_geoms import posed_geoms
+
+    return posed_geoms(hand, q)
+
+
+def _draw_model_geoms(ax, model_geoms, colors):
+    """The hand model's collision geoms, shaded, in their finger's colour (palm: the palm's)."""
+    polys, shades = [], []
+    for g in model_geoms:
+        color = _PALM_COLOR if g.finger < 0 else colors[g.finger % len(colors)]
+        for face in g.faces:
+            p = g.vertices[list(face)]
+            polys.append(p)
+            shades.append(_shade(color, _newell_normal(p)))
+    if polys:
+        ax.add_collection3d(Poly3DCollection(polys, facecolors=shades, edgecolors="none",
+                                             linewidths=0.0, alpha=0.55))
+
+
+def _draw_scene(ax, palm, box_geom, joints, tips, seg_a, seg_b, link_r, tip_r, sph_r, colors,
+                model_geoms=None):
     """Everything of one view into the 3-D axes ``ax``."""
-    ax.add_collection3d(Poly3DCollection([palm], facecolors=_PALM_COLOR, edgecolors="0.45",
-                                         linewidths=0.8, alpha=0.55))
+    if palm is not None:
+        ax.add_collection3d(Poly3DCollection([palm], facecolors=_PALM_COLOR,
+                                             edgecolors="0.45", linewidths=0.8, alpha=0.55))
     if box_geom is not None:
         _, polys, normals = box_geom
+        many = len(polys) > 24  # a tessellated surface: no edges (a box keeps its edges)
         faces = Poly3DCollection(polys, facecolors=[_shade(_BOX_COLOR, n) for n in normals],
-                                 edgecolors="0.15", linewidths=1.0, alpha=0.32)
+                                 edgecolors="none" if many else "0.15",
+                                 linewidths=0.0 if many else 1.0, alpha=0.32)
         ax.add_collection3d(faces)
+    if model_geoms is not None:
+        _draw_model_geoms(ax, model_geoms, colors)
     num_f, num_j = joints.shape[:2]
     for f in range(num_f):
         c = colors[f]
-        for j in range(num_j):
+        for j in range(num_j if model_geoms is None else 0):
             a, b = seg_a[f, j], seg_b[f, j]
             if np.linalg.norm(b - a) < 1e-9 or not np.all(np.isfinite([a, b])):
                 continue

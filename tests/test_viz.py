@@ -215,3 +215,77 @@ def test_no_pyplot_state_and_threads(hand, box):
     assert np.any(results[0] != results[1])
     plot_convergence({"best": [1, 2], "mean": [0, 1], "feasible_fraction": [0.5, 1]})
     assert plt.get_fignums() == before
+
+
+# ------------------------------------------------------------- other objects, model hands
+def _stand_ins():
+    """One stand-in object of each kind (tests/test_physics_models.py builds them)."""
+    pytest.importorskip("trimesh")
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import test_physics_models as M
+
+    objs = {k: M.shape(k, (0.0, 0.0, 3.0), **d) for k, d in M.KINDS.items() if d}
+    meshes = sorted(M.RANDOM_OBJ.glob("*.obj")) if M.RANDOM_OBJ.exists() else []
+    if meshes:
+        objs["mesh"] = M.mesh_shape(meshes[0], (0.0, 0.0, 3.0))
+    return M, objs
+
+
+def _nonblank(px):
+    """A good share of the canvas ``px`` (RGBA) is not white."""
+    assert np.mean(np.abs(px[..., :3].astype(int) - 255).sum(-1) > 40) > 0.05
+
+
+def test_every_object_kind_is_drawn(hand, tmp_path):
+    _, objs = _stand_ins()
+    base = _pixels(plot_grasp(hand, FLEXED, None, 0.5))
+    for kind, obj in objs.items():  # PNG written once; the others drawn to pixels only
+        path = tmp_path / f"{kind}.png" if kind == "sphere" else None
+        fig = plot_grasp(hand, FLEXED, obj, 0.5, path=path)
+        if path is not None:
+            _assert_png(path)
+        px = _pixels(fig)
+        _nonblank(px)
+        assert np.mean(np.any(px != base, axis=-1)) > 0.005, kind
+        assert obj.geometry().label in _texts(fig)
+
+
+def test_huge_surface_is_decimated():
+    from jaxgrasp.viz import _surface_polygons
+
+    trimesh = pytest.importorskip("trimesh")
+    m = trimesh.creation.icosphere(subdivisions=5)  # 20480 triangles
+    polys, normals = _surface_polygons(m.vertices, m.faces.tolist(), max_faces=2000)
+    assert 100 < len(polys) <= 2000 and normals.shape == (len(polys), 3)
+    centres = np.array([p.mean(0) for p in polys])
+    assert np.mean(np.sum(normals * centres, axis=1) > 0) > 0.95  # still facing outwards
+
+
+def test_allegro_hand_is_drawn_from_its_model(tmp_path):
+    M, objs = _stand_ins()
+    if not M.ALLEGRO.exists():
+        pytest.skip(f"needs {M.ALLEGRO}")
+    from jaxgrasp.model_geoms import posed_geoms
+
+    allegro = M.allegro_hand()
+    q = M.ALLEGRO_CLOSED
+    geoms = posed_geoms(allegro, q)
+    assert {g.kind for g in geoms} == {"box", "capsule"}
+    assert sorted({g.finger for g in geoms}) == [-1, 0, 1, 2, 3]
+    # every fingertip centre lies inside its capsule's drawn surface's bounding box
+    tips = np.asarray(forward_kinematics(allegro, q.astype(np.float32)).fingertips)
+    caps = [g for g in geoms if g.kind == "capsule"]
+    for f, tip in enumerate(tips):
+        v = [g for g in caps if g.finger == f][0].vertices
+        assert np.all(tip > v.min(0) - 1e-6) and np.all(tip < v.max(0) + 1e-6)
+    path = tmp_path / "allegro.png"
+    obj = M.shape("sphere", tips.mean(0), radius=0.8)
+    fig = plot_grasp(allegro, q, obj, 0.5, path=path, title="allegro")
+    _assert_png(path)
+    px = _pixels(fig)
+    _nonblank(px)
+    other = _pixels(plot_grasp(allegro, np.zeros_like(q), obj, 0.5, title="allegro"))
+    assert np.mean(np.any(px != other, axis=-1)) > 0.005
