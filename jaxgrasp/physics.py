@@ -4,18 +4,28 @@ DexGraspBench-style hold test in CPU MuJoCo.
 Units: jaxgrasp works in inches; MuJoCo works in metres. Everything this module takes or
 returns through its public API is in **inches and radians** unless a name says otherwise
 (``*_m`` metres, ``*_mm`` millimetres, ``*_deg`` degrees). The conversion happens only when
-the MJCF text is written (``INCH`` metres per inch, :mod:`jaxgrasp.units`) and when MuJoCo
-quantities are read back.  The object comes in through its
-:meth:`~jaxgrasp.objects.Box.geometry` (a box today).
+the model is built (``INCH`` metres per inch, :mod:`jaxgrasp.units`) and when MuJoCo
+quantities are read back. The object comes in through its ``geometry()``
+(:class:`~jaxgrasp.objects.ObjectGeometry`).
 
-The MJCF mirrors the ``Hand`` contract of docs/DESIGN.md exactly: the world frame is the hand
-frame; each finger is a chain of bodies, body ``j`` placed at ``joint_offsets[j]`` in body
-``j-1`` (the finger base body for ``j = 0``) with no rotation of its own, carrying a hinge about
-``joint_axes[j]``; so body ``j``'s orientation is ``R_{j-1} rot(axis_j, q_j)``, the chain of
-``kinematics.forward_kinematics``. Link ``j`` is a capsule of its ``link_radius`` from joint
-``j`` to joint ``j+1`` (to the fingertip centre for the last link); a zero-length link becomes
-a sphere of that radius; the fingertip is a sphere of its ``fingertip_radius``. See
-docs/physics.md.
+Two ways to a scene:
+
+* The built-in hand (``hand.info.model_path`` is ``None``) with a box: :func:`hand_mjcf`
+  writes MJCF text that mirrors the ``Hand`` contract of docs/DESIGN.md exactly: the world
+  frame is the hand frame; each finger is a chain of bodies, body ``j`` placed at
+  ``joint_offsets[j]`` in body ``j-1`` (the finger base body for ``j = 0``) with no rotation
+  of its own, carrying a hinge about ``joint_axes[j]``; so body ``j``'s orientation is
+  ``R_{j-1} rot(axis_j, q_j)``, the chain of ``kinematics.forward_kinematics``. Link ``j`` is
+  a capsule of its ``link_radius`` from joint ``j`` to joint ``j+1`` (to the fingertip centre
+  for the last link); a zero-length link becomes a sphere of that radius; the fingertip is a
+  sphere of its ``fingertip_radius``.
+* Any other hand or object: :func:`scene_spec` edits the hand's own MJCF (or that text, for
+  the built-in hand with another object) with ``mujoco.MjSpec``: free joints removed (the
+  hand is fixed in the world), the protocol's options, and the object body (a primitive geom
+  of its kind or one mesh geom per convex piece, a free joint, density ``object_mass /
+  volume``, the protocol's contact values with a priority above the hand's geoms). The grasp
+  is reached through the model's own position actuators (:func:`joint_targets` maps a genome
+  onto joint names). See docs/physics.md.
 """
 
 from __future__ import annotations

@@ -4,9 +4,13 @@
   it grasps, from the paper's three views (section 7, figure 13): *Asymmetric* (an oblique
   3-D view), *Side* (looking along the hand's ``y`` axis, so finger flexion is seen) and
   *Top* (looking down ``-z`` onto the palm).  Every view shows the palm (around the finger
-  bases), the object as a translucent shaded solid (its
-  :meth:`~jaxgrasp.objects.Box.geometry`), every finger's links as capsules
-  (``link_radius``) in its own colour with its joints as dots, the fingertip spheres
+  bases), the object as a translucent shaded solid (the faces of its
+  :class:`~jaxgrasp.objects.ObjectGeometry`, any kind; a surface of more than 4000
+  triangles is decimated for drawing), every finger's links as capsules (``link_radius``)
+  in its own colour with its joints as dots (for a hand read from a model,
+  ``hand.info.model_path``, the palm and links are the model's own collision geoms posed
+  by MuJoCo, :func:`jaxgrasp.model_geoms.posed_geoms`; mujoco is imported only then), the
+  fingertip spheres
   (``fingertip_radius``), the virtual spheres of the fitness (``sphere_radius``, wireframe)
   and the polygon through the fingertip centres (the fingertip triangle for a 3-finger
   hand).  All views use one centre and one span on every axis (equal aspect ratio), so

@@ -448,3 +448,22 @@ def test_result_json_with_a_model_hand_uses_from_mjcf(tmp_path, monkeypatch):
     np.testing.assert_allclose(q, ALLEGRO_CLOSED)
     rep = validate_result(record)
     assert set(rep["directions"]) == set(P.DIRECTIONS) and "verdict" in rep
+
+
+def test_validate_many_takes_any_object_and_its_jobs_pickle():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_physics import BOX, pinch
+
+    from jaxgrasp.objects import Box
+
+    hand = salisbury_hand()
+    grasps = [(hand, Box(**BOX), pinch()), (hand, shape("sphere", (0, 0, 2.6), radius=0.5),
+                                            pinch())]
+    cfg = P.ValidationConfig()
+    for g in grasps:  # what a worker process receives
+        pickle.loads(pickle.dumps(P._job(*g, cfg)))
+    res = P.validate_many(grasps, processes=1)
+    assert [r.success for r in res] == [True, True]
+    assert res[0].to_dict() == P.validate_grasp(*grasps[0]).to_dict()
