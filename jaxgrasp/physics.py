@@ -505,13 +505,14 @@ def squeeze_targets(model, data, idx: _Index, q: np.ndarray, box_m, depth_m: flo
 
 
 def _force_test(model, data, state: np.ndarray, obj_body: int, oa: int, pos0: np.ndarray,
-                quat0: np.ndarray, cfg: ValidationConfig, unit: float = 1.0
-                ) -> tuple[dict[str, DirectionResult], bool]:
+                quat0: np.ndarray, cfg: ValidationConfig, unit: float = 1.0,
+                axes: np.ndarray | None = None) -> tuple[dict[str, DirectionResult], bool]:
     """The six-direction force test from the squeezed ``state`` (mjSTATE_INTEGRATION): per
     direction a force ``force_per_mass * object_mass`` (N) on the object body for
     ``force_duration`` s, checked ``force_checks`` times. ``oa`` is the object's free-joint
     qpos address, ``pos0``/``quat0`` its planned pose (model units), ``unit`` metres per
-    model unit. Returns ``({direction: DirectionResult}, all finite)``."""
+    model unit, ``axes`` [3, 3] world-from-hand rotation of the directions (default: the
+    world's axes). Returns ``({direction: DirectionResult}, all finite)``."""
     sig = mujoco.mjtState.mjSTATE_INTEGRATION
     force = cfg.force_per_mass * cfg.object_mass
     nsteps = int(round(cfg.force_duration / cfg.timestep))
@@ -521,7 +522,9 @@ def _force_test(model, data, state: np.ndarray, obj_body: int, oa: int, pos0: np
     for name in DIRECTIONS:
         mujoco.mj_setState(model, data, state, sig)
         data.xfrc_applied[:] = 0.0
-        data.xfrc_applied[obj_body, :3] = force * np.array(_DIR_VECTORS[name])
+        direction = np.array(_DIR_VECTORS[name])
+        data.xfrc_applied[obj_body, :3] = force * (direction if axes is None
+                                                   else axes @ direction)
         # the worst pose over the checks: DexGraspBench stops at the first failed one, so a
         # direction fails if any check is out of bounds (we go on to report the worst)
         disp = ang = 0.0
@@ -1104,6 +1107,7 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
             [_finger_step(model, data, sc, f, q[f], depth) for f in range(len(sc.fingers))]))
 
     pose(q)
+    axes = _root_pose(model, data, desc.root_body)[1]  # the forces act along the hand's axes
     ho0, hh0, _ = _model_contacts(model, data, sc)
     tol = cfg.contact_tolerance * per_inch
     near0 = _model_fingers_near(model, data, sc, tol)
@@ -1124,7 +1128,8 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
     state = np.empty(mujoco.mj_stateSize(model, sig))
     mujoco.mj_getState(model, data, state, sig)
     stable = bool(np.all(np.isfinite(state)))
-    results, ok = _force_test(model, data, state, sc.obj_body, oa, pos0, quat0, cfg, unit)
+    results, ok = _force_test(model, data, state, sc.obj_body, oa, pos0, quat0, cfg, unit,
+                              axes)
     stable &= ok and not any(w.number for w in data.warning)
     return ValidationResult(
         success=all(r.passed for r in results.values()),

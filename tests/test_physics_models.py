@@ -467,3 +467,32 @@ def test_validate_many_takes_any_object_and_its_jobs_pickle():
     res = P.validate_many(grasps, processes=1)
     assert [r.success for r in res] == [True, True]
     assert res[0].to_dict() == P.validate_grasp(*grasps[0]).to_dict()
+
+
+def test_builtin_hand_read_as_a_model_agrees_with_the_mjcf_text_path(tmp_path):
+    """The Salisbury hand's MJCF written to a file and read back as a "model hand" (its own
+    actuators, nearest-point squeeze, MjSpec object) gives the text path's verdicts."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_physics import BOX, OPEN, pinch
+
+    from jaxgrasp.objects import Box
+
+    hand = salisbury_hand()
+    path = tmp_path / "salisbury.xml"
+    path.write_text(P.hand_mjcf(hand, None))
+    info = HandInfo(name="salisbury-file", model_path=str(path), root_body="hand",
+                    joint_names=tuple(tuple(f"f{i}_j{j}" for j in range(3)) for i in range(3)),
+                    fingertip_names=tuple(f"f{i}_tip" for i in range(3)))
+    as_model = hand._replace(info=info)
+    box = Box(**BOX)
+    for q, holds in ((pinch(), True), (OPEN, False)):
+        a, b = P.validate_grasp(hand, box, q), P.validate_grasp(as_model, box, q)
+        assert a.success == b.success == holds
+        assert a.fingers_in_contact == b.fingers_in_contact
+        if holds:
+            for k in P.DIRECTIONS:
+                assert b.directions[k].displacement == pytest.approx(
+                    a.directions[k].displacement, rel=0.5)
+            np.testing.assert_allclose(b.squeeze_targets, a.squeeze_targets, atol=0.05)
