@@ -778,10 +778,21 @@ def _spec(desc: HandDesc) -> mujoco.MjSpec:
     return mujoco.MjSpec.from_file(value) if kind == "file" else mujoco.MjSpec.from_string(value)
 
 
-def _fix_root(spec: mujoco.MjSpec) -> None:
-    """Deletes every free joint of the hand's model: the hand is fixed in the world."""
+def _fix_root(spec: mujoco.MjSpec, root_body: str | None) -> None:
+    """Deletes the free joints of ``root_body`` and of the bodies above it (every free joint
+    when ``root_body`` is ``None``): the hand is fixed in the world."""
+    chain = None
+    if root_body is not None:
+        body = spec.body(root_body)
+        if body is None:
+            raise ValueError(f"root body {root_body!r} not in the model")
+        chain = set()
+        while body is not None and body.name != "world":
+            chain.add(body.name)
+            body = body.parent
     for joint in list(spec.joints):
-        if joint.type == mujoco.mjtJoint.mjJNT_FREE:
+        if joint.type == mujoco.mjtJoint.mjJNT_FREE and (
+                chain is None or joint.parent.name in chain):
             spec.delete(joint)
 
 
@@ -806,14 +817,14 @@ def _root_pose(model, data, root_body: str | None) -> tuple[np.ndarray, np.ndarr
 def scene_spec(desc: HandDesc, obj_rec: dict | None = None, angles: dict | None = None, *,
                free_object: bool = True, config: ValidationConfig | None = None
                ) -> mujoco.MjSpec:
-    """The hold test's scene as an ``MjSpec``: the hand's model with its free joints
-    removed, the protocol's options (timestep, no gravity, implicitfast, elliptic cone,
-    impratio) and, with ``obj_rec`` (:func:`_object_record`), the object placed at the hand
-    root body's world pose (joints at ``angles``, others at ``qpos0``) composed with its pose
-    in the hand frame."""
+    """The hold test's scene as an ``MjSpec``: the hand's model with the free joints at and
+    above its root body removed, the protocol's options (timestep, no gravity, implicitfast,
+    elliptic cone, impratio) and, with ``obj_rec`` (:func:`_object_record`), the object
+    placed at the hand root body's world pose (joints at ``angles``, others at ``qpos0``)
+    composed with its pose in the hand frame."""
     cfg = config or ValidationConfig()
     spec = _spec(desc)
-    _fix_root(spec)
+    _fix_root(spec, desc.root_body)
     spec.option.timestep = cfg.timestep
     spec.option.gravity = [0.0, 0.0, 0.0]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST

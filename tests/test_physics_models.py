@@ -496,3 +496,19 @@ def test_builtin_hand_read_as_a_model_agrees_with_the_mjcf_text_path(tmp_path):
                 assert b.directions[k].displacement == pytest.approx(
                     a.directions[k].displacement, rel=0.5)
             np.testing.assert_allclose(b.squeeze_targets, a.squeeze_targets, atol=0.05)
+
+
+@needs_allegro
+def test_a_free_joint_at_the_root_is_removed(tmp_path):
+    spec = mujoco.MjSpec.from_file(str(ALLEGRO))
+    spec.body("palm").add_freejoint(name="palm_free")
+    path = tmp_path / "allegro_free.xml"
+    path.write_text(spec.to_xml())
+    hand = allegro_hand()
+    hand = hand._replace(info=hand.info.__class__(**{**hand.info.__dict__,
+                                                     "model_path": str(path)}))
+    obj = shape("sphere", (2.0, 0.0, 2.0), radius=0.5)
+    m = P.model_from_hand(hand, obj)
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "palm_free") < 0
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free") >= 0
+    assert m.nq == 16 + 7
