@@ -512,3 +512,20 @@ def test_a_free_joint_at_the_root_is_removed(tmp_path):
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "palm_free") < 0
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "object_free") >= 0
     assert m.nq == 16 + 7
+
+
+#: A three-finger Allegro grasp of a sphere (index, middle, thumb; ring straight), found by
+#: a short random search with this module's stand-ins; it holds with friction 1.0 (worst
+#: displacement ~1.0 cm, rotation ~10 deg with MuJoCo 4.1), not with the default 0.6.
+ALLEGRO_SPHERE_Q = np.array([[-0.0455, 1.0588, 0.1918, 1.1256], [-0.2256, 1.1291, 0.9216, 0.8397],
+                             [0.0, -0.1, 0.0, 0.0], [0.3693, 0.5582, 1.2377, 1.2881]])
+ALLEGRO_SPHERE = dict(position=(2.9951, 0.85, 0.19), radius=1.2626)
+
+
+@needs_allegro
+def test_allegro_three_finger_sphere_grasp_holds_with_friction_one():
+    hand = allegro_hand()
+    obj = shape("sphere", ALLEGRO_SPHERE["position"], radius=ALLEGRO_SPHERE["radius"])
+    res = P.validate_grasp(hand, obj, ALLEGRO_SPHERE_Q, P.ValidationConfig(friction=(1.0, 0.02)))
+    assert res.fingers_in_contact == 3 and res.stable
+    assert res.success, res.verdict()
