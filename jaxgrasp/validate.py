@@ -65,11 +65,11 @@ def load_grasp(source: str | Path | dict):
     """``(hand, object, q)`` from a RESULT.json path or its parsed dict.
 
     Reads ``hand`` (a name for ``jaxgrasp.hands.get_hand``, "salisbury" if absent; or
-    ``{"name", "model_path", "fingertips"}`` of a hand read from its MJCF, rebuilt with
-    ``jaxgrasp.mjcf.from_mjcf``), ``joint_angles`` [F][J] (rad; or ``joints`` {MJCF joint
-    name: angle}) and ``object`` ({type "box", size [3] (full side lengths, in), position
-    [3] (in, hand frame), rotation 3x3 (hand-from-object; identity if absent)}, or another
-    kind, see :func:`object_from_record`).
+    ``{"name", "model_path" (or "model_file"), "fingertips"}`` of a hand read from its MJCF,
+    rebuilt with ``jaxgrasp.mjcf.from_mjcf``), ``joint_angles`` [F][J] (rad; or ``joints``
+    {MJCF joint name: angle}) and ``object`` ({type "box", size [3] (full side lengths,
+    in), position [3] (in, hand frame), rotation 3x3 (hand-from-object; identity if
+    absent)}, or another kind, see :func:`object_from_record`).
 
     Raises:
         GraspFileError: with a one-line message on any missing or malformed field.
@@ -87,7 +87,7 @@ def _hand_from_record(record):
     """A built-in hand by name, or a hand read from ``record["model_path"]``."""
     from jaxgrasp.hands import get_hand
 
-    if isinstance(record, dict) and record.get("model_path"):
+    if isinstance(record, dict) and (record.get("model_path") or record.get("model_file")):
         return _model_hand(record)
     name = record.get("name", "salisbury") if isinstance(record, dict) else record
     if not isinstance(name, str):
@@ -99,9 +99,10 @@ def _hand_from_record(record):
 
 
 def _model_hand(record: dict):
-    """Seam: the hand of a result.json that records ``hand.model_path`` (and the
-    ``fingertips`` it was read with), rebuilt by ``jaxgrasp.mjcf.from_mjcf``."""
-    path = Path(str(record["model_path"]))
+    """Seam: the hand of a result.json that records ``hand.model_path`` (or
+    ``hand.model_file``) and the ``fingertips`` it was read with, rebuilt by
+    ``jaxgrasp.mjcf.from_mjcf``."""
+    path = Path(str(record.get("model_path") or record.get("model_file")))
     if not path.is_file():
         raise GraspFileError(f"hand model {path}: no such file")
     try:

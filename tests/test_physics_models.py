@@ -445,6 +445,10 @@ def test_result_json_with_a_model_hand_uses_from_mjcf(tmp_path, monkeypatch):
                          "position": [3.0, 0.0, 2.0], "unit": "inch"}}
     h, obj, q = load_grasp(record)
     assert calls == [(str(ALLEGRO), list(hand.info.fingertip_names))]
+    record_main = dict(record, hand={"name": "allegro", "model_file": str(ALLEGRO),
+                                     "fingertips": list(hand.info.fingertip_names)})
+    load_grasp(record_main)  # the key the integrator's result record uses
+    assert len(calls) == 2
     np.testing.assert_allclose(q, ALLEGRO_CLOSED)
     rep = validate_result(record)
     assert set(rep["directions"]) == set(P.DIRECTIONS) and "verdict" in rep
