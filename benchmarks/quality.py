@@ -466,6 +466,18 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
         f"({settings['processes']} processes)")
     phys_all = [phys_all[i * k:(i + 1) * k] for i in range(len(genomes))]
     phys = [p[w] for p, w in zip(phys_all, winners)]
+    robust = {}
+    if settings.get("robustness"):  # the same grasps at other squeezes and a lower friction
+        from jaxgrasp.physics import ValidationConfig
+
+        base = ValidationConfig()
+        for name, cfg in robustness_configs(base).items():
+            t = time.perf_counter()
+            jobs = [(problem.hand, b, q) for b, q in zip(all_boxes, genomes)]
+            robust[name] = validate_many(jobs,
+                                         processes=settings["processes"], config=cfg)
+            log(f"[{objective}] robustness {name}: {len(genomes)} hold tests in "
+                f"{time.perf_counter() - t:.1f} s")
 
     grasps = []
     for i, (q, res) in enumerate(zip(genomes, phys)):
@@ -487,6 +499,9 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
             all_touch=bool(ev["all_touch"][i]), contacts=np.asarray(ev["contacts"][i]).tolist(),
             q1=_finite(ev["q1"][i]), force_closure=bool(ev["force_closure"][i]),
             physics_success=bool(res.success), physics=res.to_dict(),
+            max_penetration_mm=float(res.max_penetration) * 25.4,
+            max_penetration_squeezed_mm=float(res.max_penetration_squeezed) * 25.4,
+            robustness={name: bool(r[i].success) for name, r in robust.items()},
             wall_per_search_s=float(per_search[i]), **extra))
     return dict(objective=objective, weights=dict(problem.weights),
                 hand=problem.hand.info.name,
@@ -494,6 +509,37 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
                 max_penetration=cfgs[0].max_penetration,
                 grasps=grasps,
                 calls=call_info, eval_wall_s=eval_wall, physics_wall_s=phys_wall)
+
+
+def robustness_configs(base) -> dict:
+    """The hold test's variants of ``--robustness``: half and one and a half times the default
+    squeeze depth, and friction 0.4 (a ``ValidationConfig`` each)."""
+    return {"squeeze 0.5x": base.replace(squeeze_depth=0.5 * base.squeeze_depth),
+            "squeeze 1.5x": base.replace(squeeze_depth=1.5 * base.squeeze_depth),
+            "friction 0.4": base.replace(friction=(0.4, base.friction[1]))}
+
+
+def robustness_table(results: dict, cases: list[dict]) -> str:
+    """Per objective and case: the hold rate at the default protocol and at each variant of
+    :func:`robustness_configs`, and the median and largest hand-object penetration in the
+    simulation (mm, after the squeeze)."""
+    head = ["objective", "case", "n", "holds %", "squeeze 0.5x %", "squeeze 1.5x %",
+            "friction 0.4 %", "median pen. mm", "max pen. mm"]
+    rows = [head]
+    for o, r in results.items():
+        for c in [*cases, None]:
+            gs = [g for g in r["grasps"] if c is None or g["case"] == c["name"]]
+            if not gs or "robustness" not in gs[0] or not gs[0]["robustness"]:
+                continue
+            share = lambda f, gs=gs: f"{100 * sum(map(f, gs)) / len(gs):.0f}"
+            pen = [g["max_penetration_squeezed_mm"] for g in gs]
+            rows.append([o, "all (pooled)" if c is None else c["name"], str(len(gs)),
+                         share(lambda g: g["physics_success"]),
+                         *(share(lambda g, n=n: g["robustness"][n])
+                           for n in ("squeeze 0.5x", "squeeze 1.5x", "friction 0.4")),
+                         f"{np.median(pen):.2f}", f"{np.max(pen):.2f}"])
+    return "\n".join("| " + " | ".join(r) + " |" for r in rows[:1] + [["---"] * len(head)]
+                     + rows[1:]) if len(rows) > 1 else ""
 
 
 def run_cases(objective: str, cases: list[dict], settings: dict, log) -> dict:
@@ -552,6 +598,9 @@ def parser() -> argparse.ArgumentParser:
                    "the same run_batch call (default 1)")
     p.add_argument("--batch", choices=("all", "case"), default="all",
                    help="'all': one run_batch call per objective (default); 'case': one per case")
+    p.add_argument("--robustness", action="store_true",
+                   help="also hold-test every grasp at 0.5x and 1.5x the squeeze depth and at "
+                   "friction 0.4, and report the simulated penetration")
     p.add_argument("--quick", action="store_true",
                    help="tiny settings: 2 seeds, 2 random boxes, 60 generations, population 60")
     p.add_argument("--json", metavar="FILE",
@@ -564,7 +613,7 @@ def _settings(args) -> dict:
     base = QUICK if args.quick else FULL
     s = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in base.items()}
     s.update(processes=max(1, args.processes), batch=args.batch, box_seed=args.box_seed,
-             hand=args.hand,
+             hand=args.hand, robustness=bool(args.robustness),
              restarts=args.restarts,
              quick=bool(args.quick), max_penetration=args.max_penetration,
              sphere_radius=args.sphere_radius)
@@ -646,6 +695,10 @@ def main(argv=None) -> int:
     for o in results:
         print(summary_line(o, pooled[o]))
     print(verdict)
+    robust = robustness_table(results, cases)
+    if robust:
+        print()
+        print(robust)
     info = common.machine_info()
     print(f"machine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax devices "
           f"{', '.join(info['devices'])}; total {total:.0f} s")
@@ -660,7 +713,7 @@ def main(argv=None) -> int:
             machine=info, versions=common.package_versions(), settings=settings,
             objectives=objectives,
             cases=cases, target=target, summary=dict(per_case=per_case, pooled=pooled),
-            table_markdown=format_table(rows),
+            table_markdown=format_table(rows), robustness_markdown=robust,
             runs={o: {k: v for k, v in r.items() if k != "grasps"} for o, r in results.items()},
             grasps=[g for r in results.values() for g in r["grasps"]])
         common.write_json(path, doc)
