@@ -357,11 +357,24 @@ _SCRIPT = """
 """
 
 
+def _compact(verts, tris):
+    """Coordinates rounded to 1e-4 in and indices in their smallest type, for a small page:
+    plotly >= 6 writes arrays as binary (float32, uint16), plotly 5 as JSON text (where a
+    rounded float64 is the shortest)."""
+    import plotly
+
+    v = np.round(np.asarray(verts, np.float64), _DIGITS)
+    t = np.asarray(tris, np.int64)
+    if int(plotly.__version__.split(".")[0]) >= 6:
+        v = v.astype(np.float32)
+        t = t.astype(np.uint16 if len(v) < 2 ** 16 else np.int32)
+    return v, t
+
+
 def _mesh3d(verts, tris, color, name, visible=True, opacity=1.0, flat=False):
     import plotly.graph_objects as go
 
-    v = np.round(np.asarray(verts, np.float64), _DIGITS).astype(np.float32)
-    t = np.asarray(tris, np.int64).astype(np.uint16 if len(v) < 2 ** 16 else np.int32)
+    v, t = _compact(verts, tris)
     return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=t[:, 0], j=t[:, 1], k=t[:, 2],
                      color=color, opacity=opacity, flatshading=flat, name=name,
                      visible=visible, hoverinfo="name", showlegend=False,
