@@ -381,6 +381,16 @@ def _mesh3d(verts, tris, color, name, visible=True, opacity=1.0, flat=False):
                      lighting=dict(ambient=0.55, diffuse=0.8, specular=0.1, roughness=0.9))
 
 
+def _bounds(obj_geometry, candidates):
+    """``([3], [3])`` the corners of the box around the object and every candidate's hand."""
+    pts = [np.asarray(v, np.float64).reshape(-1, 3) for c in candidates for v, _ in c["meshes"]]
+    if obj_geometry is not None:
+        pts.append(np.asarray(obj_geometry.vertices, np.float64).reshape(-1, 3))
+    pts = np.concatenate(pts) if pts else np.zeros((1, 3))
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    return (pts.min(axis=0), pts.max(axis=0)) if len(pts) else (np.zeros(3), np.zeros(3))
+
+
 def build_figure(obj_geometry, candidates, *, title=None):
     """The plotly figure of the page (object, one hand trace per candidate, the slider)."""
     import plotly.graph_objects as go
@@ -410,12 +420,21 @@ def build_figure(obj_geometry, candidates, *, title=None):
                                                + "</sub>",
                                  "annotations": [note]}]))
     fig = go.Figure(traces)
+    lo, hi = _bounds(obj_geometry, candidates)
+    pad = 0.03 * float(np.max(hi - lo)) + 0.05
+    lo, hi = lo - pad, hi + pad
+    axes = {f"{a}axis": dict(title=f"{a} (in)", range=[float(lo[k]), float(hi[k])])
+            for k, a in enumerate("xyz")}
+    # equal aspect in one frame for all candidates: plotly's aspectmode "data" would follow
+    # the visible hand's extent (and, with fixed ranges, stretch the axes)
+    span = hi - lo
+    ratio = span / np.cbrt(np.prod(span))
+    aspect = dict(aspectmode="manual", aspectratio=dict(zip("xyz", map(float, ratio))))
     first = steps[0]["args"][1] if steps else {"title.text": title, "annotations": []}
     fig.update_layout(
         title=dict(text=first["title.text"], x=0.5, font=dict(size=15)),
         annotations=first["annotations"],
-        scene=dict(aspectmode="data", xaxis_title="x (in)", yaxis_title="y (in)",
-                   zaxis_title="z (in)"),
+        scene=dict(**aspect, **axes),
         sliders=[dict(active=0, steps=steps, currentvalue=dict(prefix="candidate "),
                       pad=dict(t=10))] if n > 1 else [],
         height=720, margin=dict(l=0, r=0, t=90, b=10), paper_bgcolor="white")

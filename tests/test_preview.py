@@ -15,6 +15,7 @@ from jaxgrasp.hands import fingertip_radii, link_radii
 from jaxgrasp.preview import (
     HAND_COLOR,
     OBJECT_COLOR,
+    build_figure,
     hand_meshes,
     object_mesh,
     palm_polygon,
@@ -184,6 +185,21 @@ def test_page_is_self_contained_and_lists_every_candidate(page):
     assert "held" in text and "failed" in text and "not tested" in text
     assert "3/3" in text and "1/2 (failed -z)" in text and "1.5 mm" in text
     assert "0.0123" in text  # Q1
+
+
+def test_figure_has_one_equal_aspect_frame_and_one_hand_per_step(meshes):
+    pytest.importorskip("plotly")
+    _, parts = meshes
+    cands = [{"meshes": parts, "fitness": 1.0, "feasible": True, "components": {}, "q1": None,
+              "verdict": None, "label": ""}] * 2
+    fig = build_figure(BOX.geometry(), cands)
+    scene = fig.layout.scene
+    spans = [np.ptp(getattr(scene, f"{a}axis").range) for a in "xyz"]
+    ratios = [getattr(scene.aspectratio, a) for a in "xyz"]
+    np.testing.assert_allclose(np.array(ratios) / np.array(spans), ratios[0] / spans[0])
+    assert [t.visible for t in fig.data] == [True, True, False]
+    steps = fig.layout.sliders[0].steps
+    assert [s.args[0]["visible"] for s in steps] == [[True, True, False], [True, False, True]]
 
 
 def test_write_preview_checks_its_input(tmp_path):
