@@ -229,11 +229,16 @@ def merge_meshes(meshes):
 
 # ----------------------------------------------------------------------------- text
 def _fmt(value, digits: int = 4) -> str:
+    """A value for the page: ``–`` for None, yes/no, a number to ``digits`` digits, or a
+    list of them."""
     if value is None:
         return "–"
     if isinstance(value, (bool, np.bool_)):
         return "yes" if value else "no"
-    value = float(value)
+    arr = np.asarray(value, np.float64)
+    if arr.size != 1:
+        return "[" + ", ".join(_fmt(v, digits) for v in arr.reshape(-1)) + "]"
+    value = float(arr.reshape(()))
     return f"{value:.{digits}g}" if np.isfinite(value) else str(value)
 
 

@@ -208,6 +208,10 @@ def test_write_preview_checks_its_input(tmp_path):
         write_preview(tmp_path / "p.html", BOX.geometry(), [])
     with pytest.raises(ValueError, match="one entry per candidate"):
         preview_candidates(tmp_path / "p.html", HAND, BOX, _random_q(2, 2), [_report(0)])
+    one = dict(_report(0), components={"per_finger": [0.5, 0.25, 0.125]})
+    text = preview_candidates(tmp_path / "one.html", HAND, None, _random_q(2, 1), [one],
+                              ).read_text(encoding="utf-8")
+    assert "1 candidate " in text and "no object" in text and "[0.5, 0.25, 0.125]" in text
 
 
 @pytest.mark.slow  # GraspProblem.report compiles for about 35 s of CPU
