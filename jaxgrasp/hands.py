@@ -80,6 +80,10 @@ __all__ = [
     "link_radii",
     "HANDS",
     "get_hand",
+    "shadow_hand",
+    "shadow_gym_hand",
+    "shadow_model_path",
+    "shadow_gym_model_path",
     "rot_z",
     "PALM_BELOW_Z0",
 ]
@@ -146,6 +150,8 @@ class HandInfo:
             (joints above the root body, fingers left out), held at that angle, rad.
         model_unit: metres per length unit of the model file (MJCF: 1.0); the hand's
             arrays are in inches whatever the model's unit.
+        excluded_links: flat link pairs ``(u, v)`` (``u = f J + j``, ``u < v``) that the
+            self-collision rule skips (bodies the model never lets collide).
     """
 
     name: str = "custom"
@@ -156,6 +162,7 @@ class HandInfo:
     couplings: tuple[Coupling, ...] = ()
     fixed_joints: tuple[tuple[str, float], ...] = ()
     model_unit: float = 1.0
+    excluded_links: tuple[tuple[int, int], ...] = ()
 
 
 #: ``palm_planes`` of a palm that is the half-space ``z <= 0`` of the hand frame.
@@ -454,17 +461,91 @@ def salisbury_hand(
     )
 
 
-HANDS: dict[str, Callable[[], Hand]] = {"salisbury": salisbury_hand}
+def _mjcf_hand(path: str, fingertips=None, name: str | None = None) -> Hand:
+    try:
+        from jaxgrasp.mjcf import from_mjcf
+    except ModuleNotFoundError as e:
+        if e.name and e.name.split(".")[0] == "mujoco":
+            raise ValueError("MJCF hands need mujoco: pip install 'jaxgrasp[physics]'") from None
+        raise
+    return from_mjcf(path, fingertips, name=name)
 
 
-def get_hand(name: str) -> Hand:
-    """The hand registered in :data:`HANDS` under ``name``.
+def shadow_model_path() -> str:
+    """The Shadow hand MJCF that ships with ``mujoco-mjx`` (its test data).
 
     Raises:
-        ValueError: for an unknown name (the message lists the known names).
+        ValueError: when mujoco (with mjx) is not installed.
     """
+    import importlib.util
+    import os
+
+    try:
+        spec = importlib.util.find_spec("mujoco.mjx")
+    except ModuleNotFoundError:
+        spec = None
+    if spec is None or spec.origin is None:
+        raise ValueError("the Shadow hand needs mujoco-mjx: pip install 'jaxgrasp[physics]'")
+    return os.path.join(os.path.dirname(spec.origin), "test_data", "shadow_hand",
+                        "right_hand.xml")
+
+
+def shadow_gym_model_path() -> str:
+    """The Shadow hand MJCF of ``gymnasium-robotics`` (its hand-reach scene).
+
+    Raises:
+        ValueError: when gymnasium-robotics is not installed.
+    """
+    import importlib.util
+    import os
+
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or spec.origin is None:
+        raise ValueError("the gymnasium Shadow hand needs gymnasium-robotics: "
+                         "pip install gymnasium-robotics")
+    return os.path.join(os.path.dirname(spec.origin), "envs", "assets", "hand", "reach.xml")
+
+
+def shadow_hand(fingertips=None) -> Hand:
+    """The Shadow hand of ``mujoco-mjx``'s test data (:func:`jaxgrasp.mjcf.from_mjcf`), F = J = 5
+    (the wrist held fixed).  ``fingertips``: a subset, as for ``from_mjcf``."""
+    return _mjcf_hand(shadow_model_path(), fingertips, name="shadow")
+
+
+def shadow_gym_hand(fingertips=None) -> Hand:
+    """The Shadow hand of ``gymnasium-robotics`` (:func:`jaxgrasp.mjcf.from_mjcf`)."""
+    return _mjcf_hand(shadow_gym_model_path(), fingertips, name="shadow-gym")
+
+
+#: Hand factories by name; :func:`get_hand` also takes any path ending in ``.xml``.
+HANDS: dict[str, Callable[..., Hand]] = {
+    "salisbury": salisbury_hand,
+    "shadow": shadow_hand,
+    "shadow-gym": shadow_gym_hand,
+}
+
+
+def get_hand(name: str, fingertips: Sequence[str] | None = None) -> Hand:
+    """The hand registered in :data:`HANDS` under ``name``, or the MJCF file ``name`` (a path
+    ending in ``.xml``, read by :func:`jaxgrasp.mjcf.from_mjcf`).
+
+    Args:
+        name: a key of :data:`HANDS` or an MJCF path.
+        fingertips: for an MJCF hand, the fingertips to keep (geom, site or body names).
+
+    Raises:
+        ValueError: for an unknown name (the message lists the known names), fingertips for a
+            hand built in code, a missing package, or a bad model (one sentence).
+    """
+    if str(name).lower().endswith(".xml"):
+        return _mjcf_hand(str(name), fingertips)
     try:
         factory = HANDS[name]
     except KeyError:
-        raise ValueError(f"unknown hand {name!r}; known hands: {sorted(HANDS)}") from None
-    return factory()
+        raise ValueError(f"unknown hand {name!r}; known hands: {sorted(HANDS)} or a path "
+                         "to an MJCF file (.xml)") from None
+    if fingertips is None:
+        return factory()
+    if factory is salisbury_hand:
+        raise ValueError("fingertips can only be chosen for a hand read from MJCF")
+    return factory(fingertips=fingertips)

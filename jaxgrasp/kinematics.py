@@ -31,6 +31,7 @@ __all__ = [
     "kinematics_from_parts",
     "parts_of",
     "axis_angle_matrix",
+    "apply_couplings",
 ]
 
 
@@ -122,6 +123,14 @@ class KinematicsParts(NamedTuple):
     rotations: list
 
 
+def apply_couplings(hand: Hand, q: jax.Array) -> jax.Array:
+    """``[F, J]`` joint angles with the hand's couplings applied (``hand.info.couplings``):
+    a coupled joint takes ``offset + scale * q[finger, source]``; ``q`` itself when none."""
+    for c in hand.info.couplings:
+        q = q.at[c.finger, c.joint].set(c.offset + c.scale * q[c.finger, c.source])
+    return q
+
+
 def forward_kinematics_parts(hand: Hand, q: jax.Array) -> KinematicsParts:
     """Forward kinematics in component form, vectorised over fingers.
 
@@ -129,11 +138,14 @@ def forward_kinematics_parts(hand: Hand, q: jax.Array) -> KinematicsParts:
     of ``[F]`` arrays, so that under ``vmap`` all the arithmetic is elementwise (on
     XLA:CPU batched 3 x 3 dots and reductions over a trailing axis of 3 are slow).  The
     parts of a concrete hand stay numpy constants, and products with an exact 0 or +-1
-    (identity base rotations, unit coordinate axes, zero offsets) are folded away.
+    (identity base rotations, unit coordinate axes, zero offsets) are folded away.  A
+    hand with couplings (:func:`apply_couplings`) sets its coupled joints first.
     """
     f, j_count = hand.lower.shape
     dtype = hand.joint_axes.dtype
     q = jnp.reshape(q, (f, j_count)).astype(dtype)
+    if hand.info.couplings:
+        q = apply_couplings(hand, q)
 
     def split(x, shape):
         c = static_value(x)

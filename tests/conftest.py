@@ -64,3 +64,26 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip_slow)
         if "gpu" in item.keywords and not has_gpu:
             item.add_marker(skip_gpu)
+
+
+def shared_dir():
+    """The project's shared assets folder (``$JAXGRASP_SHARED``, default ``/work/shared``,
+    else ``<repository>/../shared``), or ``None`` when it is absent."""
+    from pathlib import Path
+
+    candidates = [Path(os.environ.get("JAXGRASP_SHARED", "/work/shared")),
+                  Path(__file__).resolve().parents[1].parent / "shared"]
+    return next((c for c in candidates if c.is_dir()), None)
+
+
+@pytest.fixture
+def shared_asset():
+    """``shared_asset("hands/...")``: the path of a shared asset, or skip the test."""
+
+    def get(relative: str):
+        base = shared_dir()
+        if base is None or not (base / relative).exists():
+            pytest.skip(f"shared asset {relative} absent (set JAXGRASP_SHARED)")
+        return base / relative
+
+    return get

@@ -1,0 +1,398 @@
+"""Hands read from MJCF (jaxgrasp.mjcf): loading, kinematics against MuJoCo, couplings,
+fingertip choice, bad input, the reach centre, and the fitness of an N-finger hand."""
+
+import functools
+import math
+import os
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import shared_dir
+
+mujoco = pytest.importorskip("mujoco")
+
+import jaxgrasp  # noqa: E402
+from jaxgrasp import mjcf  # noqa: E402
+from jaxgrasp.hands import get_hand, shadow_model_path  # noqa: E402
+from jaxgrasp.kinematics import forward_kinematics  # noqa: E402
+from jaxgrasp.units import METRES_PER_INCH  # noqa: E402
+
+FK = jax.jit(jax.vmap(forward_kinematics, in_axes=(None, 0)))
+SHADOW_SUBSET = ("rh_thdistal", "rh_ffdistal", "rh_mfdistal")
+
+COUPLED_XML = """
+<mujoco model="coupled">
+  <compiler angle="radian"/>
+  <worldbody>
+    <body name="arm" pos="0.1 0 0.2" euler="0.2 0.3 0.5">
+      <joint name="wrist" axis="0 1 0" range="-0.5 0.5"/>
+      <geom type="capsule" fromto="0 0 -0.1 0 0 0" size="0.02"/>
+      <body name="palm" pos="0 0 0.05" quat="0.9 0.1 0.2 0.3">
+        <geom name="palm_box" type="box" size="0.04 0.03 0.01"/>
+        <body name="f1_prox" pos="0.02 0 0.012">
+          <joint name="f1_j1" axis="0 1 0" range="-0.5 1.5"/>
+          <joint name="f1_yaw" axis="1 0 0.2" pos="0 0 0.005" range="-0.3 0.3"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.04" size="0.008"/>
+          <body name="f1_dist" pos="0 0.003 0.04" quat="0.96 0 0.28 0">
+            <joint name="f1_j2" axis="0 1 0" range="0 1.2"/>
+            <geom name="f1_tip" type="capsule" fromto="0 0 0 0 0 0.03" size="0.007"/>
+          </body>
+        </body>
+        <body name="f2_prox" pos="-0.02 0 0.012" euler="0 0 3.14159265">
+          <joint name="f2_j1" axis="0 1 0" range="-0.5 1.5"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.04" size="0.008"/>
+          <body name="f2_dist" pos="0 0 0.04">
+            <joint name="f2_j2" axis="0 1 0" range="0 1.2"/>
+            <geom name="f2_box" type="box" size="0.006 0.007 0.015" pos="0 0 0.015"/>
+            <site name="f2_site" pos="0 0 0.03"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <equality>
+    <joint joint1="f1_j2" joint2="f1_j1" polycoef="0.1 0.8 0 0 0"/>
+  </equality>
+</mujoco>
+"""
+
+
+def _coupled_path(tmp_dir) -> str:
+    path = os.path.join(tmp_dir, "coupled.xml")
+    with open(path, "w") as f:
+        f.write(COUPLED_XML)
+    return path
+
+
+def _allegro_path() -> str:
+    base = shared_dir()
+    path = None if base is None else base / "hands" / "allegro_right" / "right_hand.xml"
+    if path is None or not path.exists():
+        pytest.skip("the Allegro hand lives in ../shared, absent here (set JAXGRASP_SHARED)")
+    return str(path)
+
+
+@functools.cache
+def _tmp() -> str:
+    import tempfile
+
+    return tempfile.mkdtemp(prefix="jaxgrasp-mjcf-test-")
+
+
+def _shadow_tendon_path() -> str:
+    """The mjx Shadow hand with a fixed tendon FFJ1 + FFJ2 driven by one actuator (the
+    FFJ0 tendon of the full Shadow model)."""
+    spec = mujoco.MjSpec.from_file(shadow_model_path())
+    spec.meshdir = os.path.join(os.path.dirname(shadow_model_path()), spec.meshdir or "")
+    tendon = spec.add_tendon(name="rh_FFJ0")
+    tendon.wrap_joint("rh_FFJ1", 1.0)
+    tendon.wrap_joint("rh_FFJ2", 1.0)
+    spec.add_actuator(name="rh_A_FFJ0", target="rh_FFJ0", trntype=mujoco.mjtTrn.mjTRN_TENDON)
+    path = os.path.join(_tmp(), "shadow_tendon.xml")
+    with open(path, "w") as f:
+        f.write(spec.to_xml())
+    return path
+
+
+PATHS = {
+    "shadow": lambda: (shadow_model_path(), None),
+    "allegro": lambda: (_allegro_path(), None),
+    "coupled": lambda: (_coupled_path(_tmp()), None),
+    "shadow_subset": lambda: (shadow_model_path(), SHADOW_SUBSET),
+    "shadow_tendon": lambda: (_shadow_tendon_path(), None),
+}
+
+
+@functools.cache
+def _load_cached(name):
+    path, tips = PATHS[name]()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return mjcf.from_mjcf(path, tips), mujoco.MjModel.from_xml_path(path)
+
+
+def load(name):
+    return _load_cached(name)
+
+
+def _jid(model, name):
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+
+def _tip_body(model, name):
+    for obj, attr in ((mujoco.mjtObj.mjOBJ_GEOM, "geom_bodyid"),
+                      (mujoco.mjtObj.mjOBJ_SITE, "site_bodyid")):
+        i = mujoco.mj_name2id(model, obj, name)
+        if i >= 0:
+            return int(getattr(model, attr)[i])
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def _random_q(hand, n, seed=0):
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(hand.lower, float), np.asarray(hand.upper, float)
+    return lo + (hi - lo) * rng.random((n,) + lo.shape)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+@pytest.mark.parametrize("name, f, j", [("shadow", 5, 5), ("allegro", 4, 4), ("coupled", 2, 3),
+                                        ("shadow_subset", 3, 5)])
+def test_load_shapes_names_ranges(name, f, j):
+    hand, model = load(name)
+    assert hand.lower.shape == (f, j)
+    assert len(hand.info.joint_names) == f and all(len(n) == j for n in hand.info.joint_names)
+    assert os.path.isabs(hand.info.model_path) and hand.info.model_unit == 1.0
+    coupled = {(c.finger, c.joint) for c in hand.info.couplings}
+    sources = {(c.finger, c.source) for c in hand.info.couplings}
+    for fi, names in enumerate(hand.info.joint_names):
+        for ji, n in enumerate(names):
+            lo, hi = float(hand.lower[fi, ji]), float(hand.upper[fi, ji])
+            if n is None or (fi, ji) in coupled:
+                assert lo == hi == 0.0
+                continue
+            jid = _jid(model, n)
+            assert jid >= 0 and model.jnt_type[jid] == mujoco.mjtJoint.mjJNT_HINGE
+            mlo, mhi = model.jnt_range[jid]
+            if (fi, ji) in sources:
+                assert mlo - 1e-6 <= lo <= hi <= mhi + 1e-6
+            else:
+                np.testing.assert_allclose([lo, hi], [mlo, mhi], atol=1e-6)
+    assert np.all(np.asarray(hand.fingertip_radius) > 0)
+    assert np.all(np.asarray(hand.link_radius) <= np.asarray(hand.fingertip_radius)[:, None]
+                  + 1e6 * (np.arange(j) < j - 1))
+
+
+def test_shadow_details():
+    hand, _ = load("shadow")
+    assert hand.info.root_body == "rh_palm"
+    assert [n for n, _ in hand.info.fixed_joints] == ["rh_WRJ2", "rh_WRJ1"]
+    assert hand.roles.thumb == 4 and hand.roles.fingers == (0, 1, 2, 3)
+    assert hand.info.joint_names[0] == (None, "rh_FFJ4", "rh_FFJ3", "rh_FFJ2", "rh_FFJ1")
+    assert hand.info.couplings == ()  # the mjx model's tendons are commented out
+    assert hand.palm_planes.shape[0] >= 1 and hand.palm_planes.shape[2] == 4
+    # the contact exclude thproximal-thmiddle: links 1 and 3 of the thumb
+    assert (4 * 5 + 1, 4 * 5 + 3) in hand.info.excluded_links
+
+
+def test_shadow_registry_and_warning():
+    with pytest.warns(UserWarning, match="rh_WRJ2, rh_WRJ1"):
+        hand = get_hand("shadow")
+    assert hand.info.name == "shadow" and hand.num_fingers == 5
+    with pytest.raises(ValueError, match="MJCF"):
+        get_hand("salisbury", fingertips=["a", "b"])
+    try:
+        get_hand("shadow-gym")
+    except ValueError as e:
+        assert "gymnasium-robotics" in str(e)
+        pytest.skip("gymnasium-robotics is not installed")
+
+
+# ----------------------------------------------------------------------------- kinematics
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro", "coupled", "shadow_subset",
+                                  "shadow_tendon"])
+def test_fk_against_mujoco(name):
+    hand, model = load(name)
+    data = mujoco.MjData(model)
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, hand.info.root_body)
+    qs = _random_q(hand, 20, seed=1)
+    kin = jax.tree.map(np.asarray, FK(hand, jnp.asarray(np.concatenate(
+        [np.zeros((1,) + hand.lower.shape), qs]), jnp.float32)))
+    size = np.ptp(kin.fingertips.reshape(-1, 3), axis=0).max()
+    scale = 1.0 / METRES_PER_INCH
+
+    def pose(q):
+        data.qpos[:] = mjcf.qpos_of(model, hand, q)
+        mujoco.mj_kinematics(model, data)
+        return data.xpos[root].copy(), data.xmat[root].reshape(3, 3).copy()
+
+    # the fingertip point in its body's frame, from the zero pose
+    p0, r0 = pose(np.zeros(hand.lower.shape))
+    bodies = [_tip_body(model, n) for n in hand.info.fingertip_names]
+    local = []
+    for f, b in enumerate(bodies):
+        world = p0 + r0 @ kin.fingertips[0, f] / scale
+        local.append(data.xmat[b].reshape(3, 3).T @ (world - data.xpos[b]))
+    for i, q in enumerate(qs):
+        p, r = pose(q)
+        np.testing.assert_allclose(p, p0, atol=1e-12)  # the root does not move
+        hand_frame = lambda x, p=p, r=r: (r.T @ (x - p)) * scale  # noqa: E731
+        for f, names in enumerate(hand.info.joint_names):
+            b = bodies[f]
+            tip = hand_frame(data.xpos[b] + data.xmat[b].reshape(3, 3) @ local[f])
+            np.testing.assert_allclose(kin.fingertips[i + 1, f], tip, atol=1e-5 * size)
+            for j, n in enumerate(names):
+                if n is not None:
+                    np.testing.assert_allclose(kin.joint_positions[i + 1, f, j],
+                                               hand_frame(data.xanchor[_jid(model, n)]),
+                                               atol=1e-5 * size)
+
+
+def test_fk_jit_vmap_matches_plain():
+    hand, _ = load("shadow")
+    qs = jnp.asarray(_random_q(hand, 3, seed=2), jnp.float32)
+    batched = FK(hand, qs)
+    for i in range(3):
+        plain = forward_kinematics(hand, qs[i])
+        np.testing.assert_allclose(batched.fingertips[i], plain.fingertips, atol=1e-5)
+        np.testing.assert_allclose(batched.joint_positions[i], plain.joint_positions,
+                                   atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- couplings
+
+
+def test_joint_equality_coupling():
+    hand, model = load("coupled")
+    (c,) = hand.info.couplings
+    names = hand.info.joint_names
+    assert names[c.finger][c.joint] == "f1_j2" and names[c.finger][c.source] == "f1_j1"
+    assert math.isclose(c.scale, 0.8) and math.isclose(c.offset, 0.1)
+    # the source's range shrinks so that f1_j2 = 0.1 + 0.8 q stays in [0, 1.2]
+    np.testing.assert_allclose([hand.lower[c.finger, c.source], hand.upper[c.finger, c.source]],
+                               [-0.125, 1.375], atol=1e-6)
+    q = np.zeros(hand.lower.shape)
+    q[c.finger, c.source] = 0.5
+    mapping = mjcf.joint_mapping(hand, q)
+    assert math.isclose(mapping["f1_j2"], 0.5, rel_tol=1e-6)
+    assert mapping["wrist"] == 0.0 and set(mapping) == {
+        "wrist", "f1_j1", "f1_yaw", "f1_j2", "f2_j1", "f2_j2"}
+    np.testing.assert_allclose(mjcf.joint_angles(hand, q)[c.finger, c.joint], 0.5, atol=1e-6)
+    assert hand.info.root_body == "palm" and hand.info.fixed_joints == (("wrist", 0.0),)
+
+
+def test_tendon_coupling_shadow_variant():
+    hand, _ = load("shadow_tendon")
+    (c,) = hand.info.couplings
+    names = hand.info.joint_names[c.finger]
+    assert (names[c.joint], names[c.source]) == ("rh_FFJ1", "rh_FFJ2")
+    assert (c.scale, c.offset) == (1.0, 0.0)  # equal split of the tendon length
+
+
+# ----------------------------------------------------------------------------- fingertips
+
+
+def test_fingertips_by_geom_site_body():
+    path = _coupled_path(_tmp())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        by_geom = mjcf.from_mjcf(path, ["f1_tip", "f2_box"])
+        by_site = mjcf.from_mjcf(path, ["f1_dist", "f2_site"])
+    kin_g = forward_kinematics(by_geom, jnp.zeros(by_geom.lower.shape))
+    kin_s = forward_kinematics(by_site, jnp.zeros(by_site.lower.shape))
+    # f1: capsule end cap (geom) = the body's rule (its only geom)
+    np.testing.assert_allclose(kin_g.fingertips[0], kin_s.fingertips[0], atol=1e-6)
+    np.testing.assert_allclose(by_geom.fingertip_radius[0], 0.007 / METRES_PER_INCH, rtol=1e-6)
+    # f2: the site at the box's end face; the box's inscribed sphere sits r inside the face
+    r = float(by_geom.fingertip_radius[1])
+    np.testing.assert_allclose(r, 0.006 / METRES_PER_INCH, rtol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(kin_s.fingertips[1] - kin_g.fingertips[1]), r,
+                               rtol=1e-5)
+    assert by_site.info.fingertip_names == ("f1_dist", "f2_site")
+
+
+def test_shadow_subset_keeps_three_fingers():
+    hand, _ = load("shadow_subset")
+    full, _ = load("shadow")
+    assert hand.info.fingertip_names == SHADOW_SUBSET and hand.roles.thumb == 0
+    fixed = dict(hand.info.fixed_joints)
+    assert "rh_RFJ3" in fixed and "rh_LFJ5" in fixed and "rh_FFJ3" not in fixed
+    assert fixed["rh_RFJ3"] == 0.0
+    kin = forward_kinematics(hand, jnp.zeros(hand.lower.shape))
+    kin_full = forward_kinematics(full, jnp.zeros(full.lower.shape))
+    np.testing.assert_allclose(kin.fingertips, kin_full.fingertips[np.array([4, 0, 1])], atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("case, match", [
+    ("missing", "no MJCF file"),
+    ("malformed", "malformed MJCF"),
+    ("no_hinge", "no hinge joints"),
+    ("unknown_tip", "'nope' is no geom, site or body"),
+    ("one_tip", "at least two fingertips"),
+    ("bad_mesh", "mesh"),
+])
+def test_bad_input(case, match, tmp_path):
+    texts = {
+        "malformed": "<mujoco><worldbody><body></mujoco>",
+        "no_hinge": "<mujoco><worldbody><body><joint type='slide'/><geom size='.1'/></body>"
+                    "</worldbody></mujoco>",
+        "bad_mesh": "<mujoco><asset><mesh name='m' file='absent.stl'/></asset><worldbody>"
+                    "<body><joint/><geom type='mesh' mesh='m'/></body></worldbody></mujoco>",
+    }
+    path = str(tmp_path / f"{case}.xml")
+    tips = None
+    if case in texts:
+        with open(path, "w") as f:
+            f.write(texts[case])
+    elif case != "missing":
+        path = _coupled_path(str(tmp_path))
+        tips = ["f1_tip", "nope"] if case == "unknown_tip" else ["f1_tip"]
+    with pytest.raises(ValueError, match=match) as e:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            mjcf.from_mjcf(path, tips)
+    assert "\n" not in str(e.value)
+
+
+# ----------------------------------------------------------------------------- reach centre
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro"])
+def test_reach_center(name):
+    hand, _ = load(name)
+    c = mjcf.reach_center(hand, num=1024)
+    assert c.shape == (3,) and np.all(np.isfinite(c))
+    planes = np.asarray(hand.palm_planes, float)
+    clear = (planes[..., :3] @ c - planes[..., 3]).max(-1)
+    assert np.all(clear > 0)  # outside every palm solid
+    q = _random_q(hand, 256, seed=3)
+    tips = np.asarray(FK(hand, jnp.asarray(q, jnp.float32)).fingertips).reshape(-1, 3)
+    size = np.ptp(tips, axis=0).max()
+    assert np.linalg.norm(tips - c, axis=1).min() < 0.25 * size  # within reach
+
+
+# ----------------------------------------------------------------------------- fitness
+
+
+def _problem(name):
+    hand, _ = load(name)
+    c = mjcf.reach_center(hand, num=1024)
+    box = jaxgrasp.Box(size=(1.0, 1.0, 1.0), position=tuple(float(x) for x in c))
+    params = jaxgrasp.fitness.default_params(hand) if hasattr(jaxgrasp, "fitness") else None
+    return jaxgrasp.GraspProblem(hand=hand, obj=box, params=params), box
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro"])
+def test_fitness_finite_and_jit_vmap_matches_plain(name):
+    from jaxgrasp import fitness as fit
+
+    problem, box = _problem(name)
+    hand = problem.hand
+    qs = jnp.asarray(_random_q(hand, 4, seed=4), jnp.float32)
+    f = lambda q: fit.evaluate(q, hand, box, problem.params)  # noqa: E731
+    total_b, feas_b, comp_b = jax.jit(jax.vmap(f))(qs)
+    for i in range(len(qs)):
+        total, feas, comp = f(qs[i])
+        assert np.isfinite(float(total))
+        np.testing.assert_allclose(float(total_b[i]), float(total), rtol=1e-4, atol=1e-4)
+        assert bool(feas_b[i]) == bool(feas)
+        for k in ("triangle_area", "angle_spread", "sphere_area"):
+            np.testing.assert_allclose(comp_b[k][i], comp[k], rtol=1e-4, atol=1e-4)
+
+
+def test_tiny_search_runs():
+    problem, _ = _problem("allegro")
+    search = problem.search(population_size=16, generations=10)
+    result = search.run(jax.random.key(0), 10)
+    assert np.all(np.isfinite(np.asarray(result.best_genome)))
+    report = problem.report(result.best_genome)
+    assert np.isfinite(report["fitness"])
