@@ -25,6 +25,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrasp.geometry import (
     disc_rectangle_area,
@@ -60,6 +61,7 @@ from jaxgrasp.terms import (
 
 __all__ = [
     "FitnessParams",
+    "default_params",
     "GraspContext",
     "make_context",
     "TERMS",
@@ -147,6 +149,16 @@ class FitnessParams(NamedTuple):
     contact_depth: Any = 1.0 / 64.0
     palm_clearance: Any = 0.0
     thick_box: bool = False
+
+
+def default_params(hand: Hand, **overrides) -> FitnessParams:
+    """:class:`FitnessParams` for ``hand``: the virtual spheres of its fingertips' radii
+    (``sphere_radius`` = ``hand.fingertip_radius``, a scalar or ``[F]``, in), the other
+    parameters as :class:`FitnessParams`'s defaults (inches); ``overrides`` replace fields.
+    For the Salisbury hand this equals ``FitnessParams()``."""
+    r = np.asarray(hand.fingertip_radius, np.float64)
+    radius = float(r) if r.ndim == 0 else np.asarray(r, np.float32)
+    return FitnessParams(sphere_radius=radius)._replace(**overrides)
 
 
 class GraspContext(NamedTuple):

@@ -35,6 +35,10 @@
   part): capsule/cylinder/sphere radius, box and mesh (its bounding box): the smaller half
   extent across the box axis most aligned with the link; 0 without geoms; the distal link's is
   at most the fingertip radius.
+* Self-collision: link pairs whose bodies MuJoCo never lets collide (the same body, parent
+  and child, ``<contact><exclude>``) and pairs whose capsules already overlap in the open
+  pose (every joint at 0 clipped into its range; the capsules over-approximate the geoms
+  there) are listed in ``info.excluded_links`` and not checked.
 * Palm: the collision geoms of the root and of the bodies rigidly attached to it (no joint
   between): a box gives its 6 faces, a capsule, cylinder, sphere or ellipsoid its oriented
   bounding box, a mesh its convex hull (coplanar facets merged; more than 16 planes: its
@@ -50,6 +54,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import re
 import warnings
@@ -508,8 +513,41 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
         fixed_joints=tuple(fixed),
         model_unit=1.0,
         excluded_links=excluded)
-    hand = hand_from_fingers(fingers, palm_planes=palm, roles=roles)
-    return hand._replace(info=info)
+    hand = hand_from_fingers(fingers, palm_planes=palm, roles=roles)._replace(info=info)
+    overlap = _open_pose_overlaps(hand)
+    if overlap:
+        info = dataclasses.replace(info, excluded_links=tuple(sorted(set(excluded) | overlap)))
+        hand = hand._replace(info=info)
+    return hand
+
+
+def _open_pose_overlaps(hand: Hand) -> set[tuple[int, int]]:
+    """Link pairs (flat indices) whose capsules overlap in the open pose (every joint at 0
+    clipped into its range): the capsules over-approximate the model's geoms there."""
+    from jaxgrasp.geometry import point_segment_distance2, segment_distance2
+    from jaxgrasp.hands import fingertip_radii, link_radii
+    from jaxgrasp.rules import collision_pairs, static_link_lengths
+
+    f, j = hand.lower.shape
+    q = jnp.clip(jnp.zeros(hand.lower.shape), hand.lower, hand.upper)
+    kin = jax.tree.map(np.asarray, forward_kinematics(hand, q))
+    s, e, t = kin.segment_starts, kin.segment_ends, kin.fingertips
+    lr, rt = np.asarray(link_radii(hand)), np.asarray(fingertip_radii(hand))
+    seg, tip_seg, _ = collision_pairs(f, j, static_link_lengths(hand),
+                                      frozenset(hand.info.excluded_links))
+    out = set()
+    for u, v in seg:
+        (fu, ju), (fv, jv) = divmod(u, j), divmod(v, j)
+        d2 = float(segment_distance2(s[fu, ju], e[fu, ju], s[fv, jv], e[fv, jv]))
+        if d2 < (lr[fu, ju] + lr[fv, jv]) ** 2:
+            out.add((u, v))
+    for fu, v in tip_seg:
+        fv, jv = divmod(v, j)
+        d2 = float(point_segment_distance2(t[fu], s[fv, jv], e[fv, jv]))
+        if d2 < (rt[fu] + lr[fv, jv]) ** 2:
+            u = fu * j + j - 1
+            out.add((min(u, v), max(u, v)))
+    return out
 
 
 def _descendants(kids, b) -> list[int]:

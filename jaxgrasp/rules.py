@@ -150,13 +150,16 @@ def static_link_lengths(hand: Hand):
     return np.linalg.norm(np.concatenate([off[:, 1:], tip[:, None]], axis=1), axis=-1)
 
 
-def collision_pairs(num_fingers: int, num_joints: int, lengths=None):
+def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()):
     """Static index pairs (Python ints) checked by :func:`rule_link_collision`.
 
     Link ``u = f J + j``.  Segment pairs: links of different fingers, and non-adjacent
-    links of one finger.  Zero-length links (known statically, e.g. the Salisbury yaw link,
+    links of one finger, except the ``excluded`` pairs ``(u, v)``, ``u < v`` (a hand's
+    ``info.excluded_links``: bodies its model never lets collide; a fingertip counts as its
+    finger's last link there).  Zero-length links (known statically, e.g. the Salisbury yaw link,
     a point at the proximal joint, or padding joints) are merged into the next link of their
-    finger, which starts at the same point, and skipped.  Tip pairs: fingertip ``f`` vs the
+    finger, which starts at the same point, and skipped (the links on either side of one
+    count as adjacent).  Tip pairs: fingertip ``f`` vs the
     links of the other fingers, and fingertip pairs.
     """
     n = num_fingers * num_joints
@@ -165,16 +168,22 @@ def collision_pairs(num_fingers: int, num_joints: int, lengths=None):
         for u in range(n):
             f, j = divmod(u, num_joints)
             keep[u] = not (lengths[f, j] == 0.0 and j < num_joints - 1)
+    # a link's rank among the kept links of its finger: links on either side of a skipped
+    # point link meet at that point and count as adjacent
+    rank = [sum(keep[u - j:u]) for u in range(n) for j in [u % num_joints]]
     seg = []
     for u in range(n):
         for v in range(u + 1, n):
-            fu, ju = divmod(u, num_joints)
-            fv, jv = divmod(v, num_joints)
-            if not (keep[u] and keep[v]) or (fu == fv and abs(ju - jv) <= 1):
+            fu, fv = u // num_joints, v // num_joints
+            if not (keep[u] and keep[v]) or (fu == fv and abs(rank[u] - rank[v]) <= 1):
+                continue
+            if (u, v) in excluded:
                 continue
             seg.append((u, v))
+    last = lambda f: f * num_joints + num_joints - 1  # noqa: E731
     tip_seg = [(f, v) for f in range(num_fingers) for v in range(n)
-               if keep[v] and v // num_joints != f]
+               if keep[v] and v // num_joints != f
+               and (min(last(f), v), max(last(f), v)) not in excluded]
     tip_tip = [(a, b) for a in range(num_fingers) for b in range(a + 1, num_fingers)]
     return seg, tip_seg, tip_tip
 
@@ -186,14 +195,16 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     capsules overlap (Ericson segment-segment distance below the sum of their radii;
     adjacent links of one finger are skipped, non-adjacent ones of the same finger are
     checked), when a fingertip sphere overlaps a link of another finger, or two fingertip
-    spheres overlap.  Zero-length links are merged into the next link (see
+    spheres overlap; pairs of bodies the hand's model never lets collide
+    (``info.excluded_links``) are skipped.  Zero-length links are merged into the next link (see
     :func:`collision_pairs`); for the Salisbury hand this leaves 12 link pairs, 12 tip-link
     pairs and 3 tip pairs.
     """
     hand = ctx.hand
     starts, ends = _segments(ctx)
     f, j = hand.num_fingers, len(starts)
-    seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand))
+    seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand),
+                                            frozenset(hand.info.excluded_links))
     t = _tips(ctx)
     shared = jnp.ndim(hand.link_radius) == 0 and jnp.ndim(hand.fingertip_radius) == 0
     rl, rt = hand.link_radius, hand.fingertip_radius

@@ -34,6 +34,8 @@ __all__ = [
     "squeeze_rotation",
     "all_spheres_touch",
     "triangle_fingers",
+    "fingertip_polygon",
+    "worst_angle_spread",
     "WORST_ANGLE_SPREAD",
     "TERMS",
     "DEFAULT_WEIGHTS",
@@ -41,6 +43,13 @@ __all__ = [
 
 #: Angle spread of a degenerate triangle (angles ``(0, 0, pi)``), rad.
 WORST_ANGLE_SPREAD = math.pi * math.sqrt(2.0) / 3.0
+
+
+def worst_angle_spread(n: int) -> float:
+    """Angle spread of a collinear ``n``-gon (angles ``0, 0`` at its ends and ``pi`` at the
+    ``n - 2`` others) about ``(n - 2) pi / n``: ``pi sqrt(2 (n - 2)) / n`` rad
+    (:data:`WORST_ANGLE_SPREAD` for ``n = 3``)."""
+    return math.pi * math.sqrt(2.0 * (n - 2)) / n
 
 
 # ----------------------------------------------------------------------------- shared reads
@@ -100,6 +109,68 @@ def _triangle(ctx: GraspContext):
     return two_s, ab, ac, bc
 
 
+def _plane_normal(c: jax.Array) -> jax.Array:
+    """``[3]`` unit eigenvector of the smallest eigenvalue of the symmetric ``c [3, 3]``
+    (closed form: Smith's trigonometric eigenvalue, then the largest cross product of two rows
+    of ``c - lambda I``); ``+z`` when ``c`` has no preferred direction."""
+    q = jnp.trace(c) / 3.0
+    off = c[0, 1] ** 2 + c[0, 2] ** 2 + c[1, 2] ** 2
+    p2 = (c[0, 0] - q) ** 2 + (c[1, 1] - q) ** 2 + (c[2, 2] - q) ** 2 + 2.0 * off
+    p = jnp.sqrt(p2 / 6.0)
+    safe_p = jnp.where(p > 0.0, p, 1.0)
+    b = (c - q * jnp.eye(3, dtype=c.dtype)) / safe_p
+    r = jnp.clip(jnp.linalg.det(b) / 2.0, -1.0, 1.0)
+    phi = jnp.arccos(r) / 3.0
+    lam = q + 2.0 * p * jnp.cos(phi + 2.0 * math.pi / 3.0)
+    m = c - lam * jnp.eye(3, dtype=c.dtype)
+    cands = jnp.stack([jnp.cross(m[0], m[1]), jnp.cross(m[0], m[2]), jnp.cross(m[1], m[2])])
+    n2 = jnp.sum(cands * cands, axis=-1)
+    best = cands[jnp.argmax(n2)]
+    norm2 = jnp.max(n2)
+    ok = norm2 > 1e-30
+    z = jnp.array([0.0, 0.0, 1.0], c.dtype)
+    return jnp.where(ok, best / jnp.sqrt(jnp.where(ok, norm2, 1.0)), z)
+
+
+def fingertip_polygon(points: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Area and interior angles of the polygon of ``points [N, 3]`` (in) in their plane.
+
+    The plane: through the centroid, normal to the direction of least variance (the smallest
+    eigenvector of the points' 3 x 3 covariance).  The points, projected into it, are ordered
+    by their angle about the centroid (a star-shaped, simple polygon); the area is the
+    shoelace sum of the ordered points (in^2) and the interior angle at each vertex the angle
+    from its next to its previous edge, in ``[0, 2 pi)`` (rad; they sum to ``(N - 2) pi``).
+    Coincident points give an angle of 0.  Returns ``(area [], angles [N])``.
+    """
+    centre = jnp.mean(points, axis=0)
+    d = points - centre
+    n = _plane_normal(d.T @ d / points.shape[0])
+    # an orthonormal in-plane basis (Duff et al. 2017)
+    sign = jnp.where(n[2] >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + n[2])
+    bb = n[0] * n[1] * a
+    e1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * bb, -sign * n[0]])
+    e2 = jnp.stack([bb, sign + n[1] * n[1] * a, -n[1]])
+    u, v = d @ e1, d @ e2
+    order = jnp.argsort(jnp.arctan2(v, u))
+    u, v = u[order], v[order]
+    un, vn = jnp.roll(u, -1), jnp.roll(v, -1)
+    up, vp = jnp.roll(u, 1), jnp.roll(v, 1)
+    area = 0.5 * jnp.sum(u * vn - un * v)
+    nx, ny, px, py = un - u, vn - v, up - u, vp - v
+    angle = jnp.arctan2(nx * py - ny * px, nx * px + ny * py)
+    angle = jnp.where(angle < 0.0, angle + 2.0 * math.pi, angle)
+    return jnp.maximum(area, 0.0), angle
+
+
+def _polygon(ctx: GraspContext):
+    """``(area, angles)`` of :func:`fingertip_polygon` over all fingertips for a hand of more
+    than three fingers (and no ``params.finger_roles``), else ``None`` (the triangle)."""
+    if ctx.params.finger_roles is not None or ctx.hand.num_fingers <= 3:
+        return None
+    return fingertip_polygon(jnp.stack(kin_parts(ctx).tips, axis=-1))
+
+
 # ----------------------------------------------------------------------------- the paper's
 
 
@@ -118,9 +189,14 @@ def triangle_area(ctx: GraspContext) -> jax.Array:
     """Triangle area (paper 4.2): ``|(b - a) × (c - a)| / 2`` of three fingertips, in^2.
 
     The vertices are the fingertips of :func:`triangle_fingers` (0 for a hand of fewer than
-    three fingers).  With ``params.contact_gate`` it is 0 unless every virtual sphere touches
-    the object.  Maximise.
+    three fingers).  A hand of ``N > 3`` fingers (without ``params.finger_roles``) uses the
+    polygon of all its fingertips in their best-fit plane (:func:`fingertip_polygon`).  With
+    ``params.contact_gate`` it is 0 unless every virtual sphere touches the object.  Maximise.
     """
+    poly = _polygon(ctx)
+    if poly is not None:
+        counts = ~jnp.asarray(ctx.params.contact_gate, bool) | all_spheres_touch(ctx)
+        return jnp.where(counts, poly[0], 0.0)
     tri = _triangle(ctx)
     if tri is None:
         return jnp.zeros((), ctx.kin.fingertips.dtype)
@@ -137,9 +213,19 @@ def angle_spread(ctx: GraspContext) -> jax.Array:
     ``gamma = pi - alpha - beta``; ``std = sqrt(mean((theta - pi/3)^2))``.  Equilateral -> 0.
     Degenerate triangles (collinear or coincident tips) give angles ``(0, 0, pi)``, the
     largest spread ``pi sqrt(2)/3``, as does a grasp with ``params.contact_gate`` whose
-    spheres do not all touch the object, or a hand of fewer than three fingers.  Minimise
-    (default weight -1).
+    spheres do not all touch the object, or a hand of fewer than three fingers.  A hand of
+    ``N > 3`` fingers (without ``params.finger_roles``) uses the interior angles of its
+    fingertip polygon (:func:`fingertip_polygon`) about the regular polygon's
+    ``(N - 2) pi / N``; its worst value is the collinear polygon's
+    (:func:`worst_angle_spread`).  Minimise (default weight -1).
     """
+    poly = _polygon(ctx)
+    if poly is not None:
+        n = ctx.hand.num_fingers
+        mean = (n - 2) * math.pi / n
+        spread = jnp.sqrt(jnp.maximum(jnp.mean(jnp.square(poly[1] - mean)), 0.0))
+        counts = ~jnp.asarray(ctx.params.contact_gate, bool) | all_spheres_touch(ctx)
+        return jnp.where(counts, spread, worst_angle_spread(n))
     tri = _triangle(ctx)
     if tri is None:
         return jnp.full((), WORST_ANGLE_SPREAD, ctx.kin.fingertips.dtype)

@@ -695,3 +695,104 @@ def test_context_is_plain_data_a_tree_map_keeps_every_term():
         assert float(a[name]) == float(b[name]), name
     assert {k: bool(v) for k, v in ra.items()} == {k: bool(v) for k, v in rb.items()}
     assert isinstance(fit.make_context(HAND, q, box).box, Box)  # the old field name reads
+
+
+# ----------------------------------------------------------------------------- N fingers
+
+
+def _polygon_ref(points):
+    """Float64 reference of terms.fingertip_polygon: (area, interior angles, sorted)."""
+    p = np.asarray(points, np.float64)
+    d = p - p.mean(0)
+    _, vecs = np.linalg.eigh(d.T @ d)
+    n = vecs[:, 0]
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    uv = np.stack([d @ e1, d @ e2], 1)
+    uv = uv[np.argsort(np.arctan2(uv[:, 1], uv[:, 0]))]
+    if np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1]) < 0:
+        uv = uv[::-1]  # the reference's basis may be left-handed
+    nxt, prv = np.roll(uv, -1, 0) - uv, np.roll(uv, 1, 0) - uv
+    area = 0.5 * np.sum(uv[:, 0] * np.roll(uv[:, 1], -1) - np.roll(uv[:, 0], -1) * uv[:, 1])
+    ang = np.mod(np.arctan2(nxt[:, 0] * prv[:, 1] - nxt[:, 1] * prv[:, 0],
+                            np.sum(nxt * prv, 1)), 2 * PI)
+    return area, np.sort(ang)
+
+
+def _points_hand(points):
+    """A hand of N one-joint fingers whose fingertips sit at ``points`` (q = 0)."""
+    from jaxgrasp.hands import make_hand
+
+    n = len(points)
+    return make_hand(base_positions=points, base_rotations=[np.eye(3)] * n,
+                     joint_axes=[[[0.0, 0.0, 1.0]]] * n, joint_offsets=np.zeros((n, 1, 3)),
+                     tip_offset=np.zeros((n, 3)), lower=np.zeros((n, 1)),
+                     upper=np.zeros((n, 1)), link_radius=0.1, fingertip_radius=0.2)
+
+
+def test_fingertip_polygon_against_float64_reference():
+    from jaxgrasp.terms import fingertip_polygon
+
+    poly = jax.jit(fingertip_polygon)
+    rng = np.random.default_rng(0)
+    for n in (4, 5, 6):
+        r = 2.0
+        ring = np.array([[r * np.cos(a), r * np.sin(a), 0.0]
+                         for a in 2 * PI * np.arange(n) / n])
+        for rot in random_rotations(3, seed=n):
+            pts = rng.permutation(ring) @ rot.T + rng.normal(size=3)
+            area, ang = poly(jnp.asarray(pts, jnp.float32))
+            np.testing.assert_allclose(area, 0.5 * n * r * r * np.sin(2 * PI / n), rtol=1e-5)
+            np.testing.assert_allclose(ang, (n - 2) * PI / n, atol=1e-4)
+        for _ in range(5):  # random, roughly planar, star-shaped
+            pts = rng.normal(size=(n, 3)) * [2.0, 1.5, 0.2]
+            area, ang = poly(jnp.asarray(pts, jnp.float32))
+            ref_area, ref_ang = _polygon_ref(pts)
+            np.testing.assert_allclose(area, ref_area, rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(np.sort(np.asarray(ang)), ref_ang, atol=1e-3)
+            np.testing.assert_allclose(np.sum(ang), (n - 2) * PI, atol=1e-4)
+
+
+def test_polygon_terms_for_n_fingers():
+    from jaxgrasp import terms
+
+    square = [[0, 0, 1], [2, 0, 1], [2, 2, 1], [0, 2, 1]]
+    pentagon = [[np.cos(a), np.sin(a), 3.0] for a in 2 * PI * np.arange(5) / 5]
+    box = Box(size=(1.0, 1.0, 1.0), position=(0.0, 0.0, -20.0))  # far: no sphere touches
+    for pts, area, spread in ((square, 4.0, 0.0), (pentagon, 2.5 * np.sin(2 * PI / 5), 0.0),
+                              ([[0, 0, 0], [1, 0, 0], [3, 0, 0], [1, 1, 0]], 1.5, None)):
+        hand = _points_hand(pts)
+        kin = forward_kinematics(hand, jnp.zeros(hand.lower.shape))
+        ctx = GraspContext(hand, kin, box, FitnessParams(contact_gate=False))
+        np.testing.assert_allclose(terms.triangle_area(ctx), area, rtol=1e-5)
+        s = float(terms.angle_spread(ctx))
+        if spread is not None:
+            np.testing.assert_allclose(s, spread, atol=1e-5)
+        else:  # a reflex vertex: angles 90-deg... reference
+            _, ang = _polygon_ref(pts)
+            n = len(pts)
+            np.testing.assert_allclose(s, np.sqrt(np.mean((ang - (n - 2) * PI / n) ** 2)),
+                                       atol=1e-4)
+        gated = GraspContext(hand, kin, box, FitnessParams())
+        assert float(terms.triangle_area(gated)) == 0.0
+        np.testing.assert_allclose(terms.angle_spread(gated),
+                                   terms.worst_angle_spread(len(pts)), rtol=1e-6)
+        # finger_roles forces the paper's triangle of three fingertips
+        tri = GraspContext(hand, kin, box, FitnessParams(contact_gate=False,
+                                                         finger_roles=(0, 1, 2)))
+        a, b, c = (np.asarray(pts[i], float) for i in range(3))
+        np.testing.assert_allclose(terms.triangle_area(tri),
+                                   0.5 * np.linalg.norm(np.cross(b - a, c - a)), rtol=1e-5)
+    assert math.isclose(terms.worst_angle_spread(3), terms.WORST_ANGLE_SPREAD)
+
+
+def test_collision_pairs_excluded_and_point_links():
+    # a finger of links 0 (length 1), 1 (a point), 2 (length 1): links 0 and 2 meet at the
+    # point link and count as adjacent; an excluded pair is dropped
+    lengths = np.array([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    seg, tip_seg, _ = rules.collision_pairs(2, 3, lengths)
+    assert (0, 2) not in seg and (3, 5) in seg
+    seg_x, tip_x, _ = rules.collision_pairs(2, 3, lengths, excluded=frozenset({(0, 3), (2, 5)}))
+    assert (0, 3) not in seg_x and set(seg) - set(seg_x) == {(0, 3), (2, 5)}
+    assert (0, 5) not in tip_x and (1, 2) not in tip_x and (0, 4) in tip_x
