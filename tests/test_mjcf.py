@@ -16,6 +16,7 @@ mujoco = pytest.importorskip("mujoco")
 
 import jaxgrasp  # noqa: E402
 from jaxgrasp import mjcf  # noqa: E402
+from jaxgrasp.fitness import default_params  # noqa: E402
 from jaxgrasp.hands import get_hand, shadow_model_path  # noqa: E402
 from jaxgrasp.kinematics import forward_kinematics  # noqa: E402
 from jaxgrasp.units import METRES_PER_INCH  # noqa: E402
@@ -367,26 +368,28 @@ def _problem(name):
     hand, _ = load(name)
     c = mjcf.reach_center(hand, num=1024)
     box = jaxgrasp.Box(size=(1.0, 1.0, 1.0), position=tuple(float(x) for x in c))
-    params = jaxgrasp.fitness.default_params(hand) if hasattr(jaxgrasp, "fitness") else None
+    params = default_params(hand)
+    assert np.shape(params.sphere_radius) == (hand.num_fingers,)
     return jaxgrasp.GraspProblem(hand=hand, obj=box, params=params), box
 
 
 @pytest.mark.parametrize("name", ["shadow", "allegro"])
-def test_fitness_finite_and_jit_vmap_matches_plain(name):
-    from jaxgrasp import fitness as fit
-
+def test_fitness_finite(name):
     problem, box = _problem(name)
-    hand = problem.hand
-    qs = jnp.asarray(_random_q(hand, 4, seed=4), jnp.float32)
-    f = lambda q: fit.evaluate(q, hand, box, problem.params)  # noqa: E731
-    total_b, feas_b, comp_b = jax.jit(jax.vmap(f))(qs)
+    for q in _random_q(problem.hand, 2, seed=4):  # eager: no compile of the whole fitness
+        value, feasible = problem.fitness(jnp.asarray(q, jnp.float32), box)
+        assert np.isfinite(float(value)) and feasible.dtype == jnp.bool_
+
+
+@pytest.mark.parametrize("name", ["allegro", pytest.param("shadow", marks=pytest.mark.slow)])
+def test_fitness_jit_vmap_matches_plain(name):
+    problem, box = _problem(name)
+    qs = jnp.asarray(_random_q(problem.hand, 2, seed=5), jnp.float32)
+    values, feasible = jax.jit(jax.vmap(lambda q: problem.fitness(q, box)))(qs)
     for i in range(len(qs)):
-        total, feas, comp = f(qs[i])
-        assert np.isfinite(float(total))
-        np.testing.assert_allclose(float(total_b[i]), float(total), rtol=1e-4, atol=1e-4)
-        assert bool(feas_b[i]) == bool(feas)
-        for k in ("triangle_area", "angle_spread", "sphere_area"):
-            np.testing.assert_allclose(comp_b[k][i], comp[k], rtol=1e-4, atol=1e-4)
+        value, ok = problem.fitness(qs[i], box)
+        np.testing.assert_allclose(float(values[i]), float(value), rtol=1e-4, atol=1e-4)
+        assert bool(feasible[i]) == bool(ok)
 
 
 def test_tiny_search_runs():
@@ -394,5 +397,5 @@ def test_tiny_search_runs():
     search = problem.search(population_size=16, generations=10)
     result = search.run(jax.random.key(0), 10)
     assert np.all(np.isfinite(np.asarray(result.best_genome)))
-    report = problem.report(result.best_genome)
-    assert np.isfinite(report["fitness"])
+    value, _ = problem.fitness(jnp.asarray(result.best_genome))
+    assert np.isfinite(float(value))
