@@ -109,3 +109,73 @@ def triangle_angles_ref(a, b, c):
 
 def random_rotations(n, seed):
     return Rotation.random(n, random_state=seed).as_matrix()
+
+
+# ----------------------------------------------------------------------------- primitives
+
+
+def shape_patches(kind, dims):
+    """Parametrised surface patches of a primitive in its object frame (float64): a list of
+    ``(fn(u, v) -> [..., 3], area_element(u, v) -> [...], (u0, u1), (v0, v1))``."""
+    two_pi = 2 * np.pi
+    if kind in ("sphere", "ellipsoid"):
+        a = np.broadcast_to(np.asarray(dims, float), (3,))
+
+        def fn(t, f):
+            return np.stack([a[0] * np.sin(t) * np.cos(f), a[1] * np.sin(t) * np.sin(f),
+                             a[2] * np.cos(t)], -1)
+
+        def el(t, f):
+            dt = np.stack([a[0] * np.cos(t) * np.cos(f), a[1] * np.cos(t) * np.sin(f),
+                           -a[2] * np.sin(t)], -1)
+            df = np.stack([-a[0] * np.sin(t) * np.sin(f), a[1] * np.sin(t) * np.cos(f),
+                           0 * t], -1)
+            return np.linalg.norm(np.cross(dt, df), axis=-1)
+
+        return [(fn, el, (0, np.pi), (0, two_pi))]
+    r, height = dims
+    h = height / 2
+    side = (lambda z, f: np.stack([r * np.cos(f), r * np.sin(f), z], -1),
+            lambda z, f: r + 0 * z, (-h, h), (0, two_pi))
+    if kind == "cylinder":
+        caps = [(lambda p, f, s=s: np.stack([p * np.cos(f), p * np.sin(f), s * h + 0 * p], -1),
+                 lambda p, f: p, (0, r), (0, two_pi)) for s in (1.0, -1.0)]
+        return [side, *caps]
+    caps = [(lambda t, f, s=s: np.stack([r * np.sin(t) * np.cos(f), r * np.sin(t) * np.sin(f),
+                                         s * (h + r * np.cos(t))], -1),
+             lambda t, f: r * r * np.sin(t), (0, np.pi / 2), (0, two_pi)) for s in (1.0, -1.0)]
+    return [side, *caps]
+
+
+def patch_area_in_ball_ref(patches, centre, radius, n=(400, 1200)):
+    """Area of the surface patches inside the ball, midpoint rule of the exact area element
+    times the exact inside indicator on an ``n`` parameter grid per patch (float64)."""
+    c = np.asarray(centre, float)
+    total = 0.0
+    for fn, el, (u0, u1), (v0, v1) in patches:
+        du, dv = (u1 - u0) / n[0], (v1 - v0) / n[1]
+        u = u0 + (np.arange(n[0]) + 0.5) * du
+        v = v0 + (np.arange(n[1]) + 0.5) * dv
+        uu, vv = np.meshgrid(u, v, indexing="ij")
+        inside = np.sum((fn(uu, vv) - c) ** 2, -1) <= radius**2
+        total += np.sum(el(uu, vv) * inside) * du * dv
+    return total
+
+
+def closest_point_ref(patches, x, n=(120, 240)):
+    """Closest surface point of patches to ``x`` (dense samples, then L-BFGS-B), float64."""
+    from scipy.optimize import minimize
+
+    x = np.asarray(x, float)
+    best, best_d = None, np.inf
+    for fn, _, (u0, u1), (v0, v1) in patches:
+        uu, vv = np.meshgrid(np.linspace(u0, u1, n[0]), np.linspace(v0, v1, n[1]),
+                             indexing="ij")
+        d = np.sum((fn(uu, vv) - x) ** 2, -1)
+        i = np.unravel_index(np.argmin(d), d.shape)
+        res = minimize(lambda q, fn=fn: np.sum((fn(q[0], q[1]) - x) ** 2), [uu[i], vv[i]],
+                       method="L-BFGS-B", bounds=[(u0, u1), (v0, v1)],
+                       options={"ftol": 1e-15, "gtol": 1e-12})
+        if res.fun < best_d:
+            best, best_d = fn(res.x[0], res.x[1]), res.fun
+    return best, np.sqrt(best_d)

@@ -1,0 +1,866 @@
+"""Smooth primitives to grasp: :class:`Sphere`, :class:`Cylinder`, :class:`Capsule`,
+:class:`Ellipsoid`.
+
+Each is a registered JAX pytree implementing the whole :class:`~jaxgrasp.objects.GraspObject`
+interface (inches, hand frame).  ``position`` is the shape's centre and ``rotation`` the
+hand-from-object rotation, as for :class:`~jaxgrasp.objects.Box`; the axis of a cylinder or
+capsule is the object-frame ``z`` (as MuJoCo's), ``height`` the length of its cylindrical part
+(a capsule's is MuJoCo's ``2 * half-length``).
+
+Signed distance, closest point and outward normal are exact (the ellipsoid's closest point is
+the root of Eberly's one-dimensional equation, solved by a fixed safeguarded bisection and two
+Newton steps in a float32-safe variable).  Sphere area (the surface area inside a virtual
+sphere of radius ``R`` at ``c``):
+
+* sphere: the exact cap area of two intersecting spheres;
+* cylinder: the caps are disc-disc lenses (exact); the side is developable, so its area is
+  ``∫ 2 r acos(...) dz``, the arc of each axial circle inside the ball, integrated by
+  Gauss-Legendre after the substitution ``z = z_c + L sin(phi)`` that removes the square-root
+  ends of the integrand;
+* capsule: the same side band plus the two hemispheres, each a band of circles of latitude
+  integrated the same way over the polar angle;
+* ellipsoid: a product quadrature in polar coordinates around the contact on the unit sphere
+  that the ellipsoid is the image of: per polar direction the boundary angle is a bracketed
+  root (bisection, then one false-position step), the radial integral is Gauss-Legendre.
+
+Contact planes (the paper's count of surface planes a sphere reaches into): a smooth surface
+counts 1 when the sphere's reach is closer than its distance to the surface; a cylinder
+counts each of its side, top and bottom that lies within reach (its rim gives 2).
+``contact_margin`` is the distance on the surface from the contact to the nearest rim (only a
+cylinder has rims), capped at :data:`MARGIN_CAP`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrasp.geometry import point_segment_distance2_c, segment_distance2_c
+from jaxgrasp.objects import ObjectGeometry
+from jaxgrasp.tracing import is_concrete
+
+__all__ = [
+    "Sphere",
+    "Cylinder",
+    "Capsule",
+    "Ellipsoid",
+    "ShapeQuery",
+    "MARGIN_CAP",
+    "BAND_NODES",
+    "ELLIPSOID_DIRECTIONS",
+    "ELLIPSOID_NODES",
+]
+
+#: ``contact_margin`` of a contact far from every rim (and of rimless shapes), in.
+MARGIN_CAP = 10.0
+#: Gauss-Legendre nodes of each band integral (cylinder side, capsule side and hemispheres).
+BAND_NODES = 16
+#: Polar directions (trapezoid rule) and radial Gauss-Legendre nodes of the ellipsoid area.
+ELLIPSOID_DIRECTIONS = 16
+ELLIPSOID_NODES = 8
+_BISECTIONS = 12                # ellipsoid area: boundary-angle bisection steps
+_ROOT_BISECTIONS = 24           # ellipsoid closest point: bisection steps, then 2 Newton steps
+_GOLDEN = 24                    # golden-section steps of a segment's smallest signed distance
+_TINY = 1e-30
+
+_GL_X, _GL_W = (np.asarray(v, np.float64) for v in np.polynomial.legendre.leggauss(BAND_NODES))
+_EL_X, _EL_W = (np.asarray(v, np.float64)
+                for v in np.polynomial.legendre.leggauss(ELLIPSOID_NODES))
+
+
+class ShapeQuery(NamedTuple):
+    """``sphere_query`` of ``F`` virtual spheres on a primitive (object frame, in).
+
+    Attributes:
+        p: ``[F, 3]`` sphere centres.
+        u: ``[F, 3]`` distal directions (unit or zero).
+        radius: ``[F]`` sphere radii.
+        sdf: ``[F]`` signed distance of each centre (negative inside).
+        normal: ``[F, 3]`` outward unit normal at each centre's closest surface point.
+    """
+
+    p: jax.Array
+    u: jax.Array
+    radius: jax.Array
+    sdf: jax.Array
+    normal: jax.Array
+
+
+def _dtype():
+    return jax.dtypes.canonicalize_dtype(jnp.float64)
+
+
+def _unit(v, fallback):
+    """``v / |v|`` along the last axis, ``fallback`` where ``|v|`` is (nearly) zero."""
+    n2 = jnp.sum(v * v, axis=-1, keepdims=True)
+    ok = n2 > 1e-24
+    return jnp.where(ok, v / jnp.sqrt(jnp.where(ok, n2, 1.0)),
+                     jnp.broadcast_to(jnp.asarray(fallback, v.dtype), v.shape))
+
+
+def _safe_acos(x):
+    return jnp.arccos(jnp.clip(x, -1.0, 1.0))
+
+
+def _stack(c):
+    return jnp.stack(jnp.broadcast_arrays(*c), axis=-1)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _check_dims(cls: str, name: str, value, n: int | None) -> None:
+    """ValueError unless concrete ``value`` is a finite positive scalar (``n`` None) or ``[n]``."""
+    if not is_concrete(value):
+        return
+    a = np.asarray(value, np.float64)
+    shape = "a scalar" if n is None else f"shape [{n}]"
+    if (n is None and a.ndim != 0) or (n is not None and a.shape[-1:] != (n,)):
+        raise ValueError(f"{cls} {name} must be {shape}, got shape {a.shape}.")
+    if not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"{cls} {name} must be finite and > 0 (in), got {a}.")
+
+
+def _check_pose(cls: str, position, rotation) -> None:
+    if is_concrete(position):
+        p = np.asarray(position, np.float64)
+        if p.shape[-1:] != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"{cls} position must be a finite [3] point (in), got {p}.")
+    if is_concrete(rotation):
+        r = np.asarray(rotation, np.float64)
+        if r.ndim < 2 or r.shape[-2:] != (3, 3) or not np.all(np.isfinite(r)):
+            raise ValueError(f"{cls} rotation must be a finite [3, 3] matrix, got shape "
+                             f"{r.shape}.")
+        err = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max()
+        if err > 1e-4 or np.any(np.linalg.det(r) < 0):
+            raise ValueError(f"{cls} rotation must be a proper rotation (orthonormal, "
+                             f"det +1); max deviation from R^T R = I is {err:.3g}.")
+
+
+# ----------------------------------------------------------------------------- shared formulas
+
+
+def sphere_cap_area(r, d, big_r):
+    """Area of the sphere of radius ``r`` inside a ball of radius ``big_r`` whose centre lies
+    at distance ``d`` from the sphere's centre: ``pi r (R^2 - (r - d)^2) / d`` clipped to
+    ``[0, 4 pi r^2]`` (exact; broadcasts; in^2)."""
+    gap = jnp.abs(r - d)
+    num = (big_r - gap) * (big_r + gap)
+    area = math.pi * r * num / jnp.maximum(d, _TINY)
+    return jnp.clip(jnp.where(num > 0.0, area, 0.0), 0.0, 4.0 * math.pi * r * r)
+
+
+def disc_disc_area(a2, b, dist):
+    """Area of the intersection of discs of radii ``sqrt(a2)`` and ``b`` whose centres lie
+    ``dist`` apart (exact lens formula, branch-free; ``a2 <= 0``: 0; in^2)."""
+    a2 = jnp.maximum(a2, 0.0)
+    a = jnp.sqrt(a2)
+    d = jnp.maximum(dist, 1e-12)
+    b2 = b * b
+    t1 = a2 * _safe_acos((d * d + a2 - b2) / jnp.maximum(2.0 * d * a, _TINY))
+    t2 = b2 * _safe_acos((d * d + b2 - a2) / jnp.maximum(2.0 * d * b, _TINY))
+    k = (-d + a + b) * (d + a - b) * (d - a + b) * (d + a + b)
+    lens = t1 + t2 - 0.5 * jnp.sqrt(jnp.maximum(k, 0.0))
+    small = jnp.minimum(a, b)
+    full = math.pi * small * small
+    return jnp.where(d + small <= jnp.maximum(a, b), full,
+                     jnp.where(d >= a + b, 0.0, jnp.clip(lens, 0.0, full)))
+
+
+def _band_area(ring, lo, hi, mid, half, rho_p, z_p, big_r2):
+    """Area inside a ball of a band of coaxial circles (a surface of revolution).
+
+    The band is ``t in [lo, hi]``; ``ring(t) -> (radius, height, ds/dt)`` of the circle at
+    ``t``.  The circle of radius ``a`` at height ``z`` has an arc of length
+    ``2 a acos((a^2 + rho_p^2 - s^2) / (2 a rho_p))`` inside the ball, ``s^2 = R^2 - (z -
+    z_p)^2`` (``rho_p``, ``z_p``: the ball centre's axial distance and height).  Where
+    ``|t - mid| > half`` no circle meets the ball; ``t = mid + half sin(phi)`` makes the
+    integrand smooth at those ends, and the ``phi`` range is Gauss-Legendre integrated.
+    """
+    safe_half = jnp.maximum(half, _TINY)
+    p0 = jnp.arcsin(jnp.clip((lo - mid) / safe_half, -1.0, 1.0))
+    p1 = jnp.arcsin(jnp.clip((hi - mid) / safe_half, -1.0, 1.0))
+    x = jnp.asarray(_GL_X, p0.dtype)
+    w = jnp.asarray(_GL_W, p0.dtype)
+    c, hw = 0.5 * (p0 + p1), 0.5 * (p1 - p0)
+    phi = c[..., None] + hw[..., None] * x
+    t = mid[..., None] + half[..., None] * jnp.sin(phi)
+    a, z, ds = ring(t)
+    rp = rho_p[..., None]
+    s2 = big_r2[..., None] - jnp.square(z - z_p[..., None])
+    num = a * a + rp * rp - s2
+    arc = 2.0 * a * _safe_acos(num / jnp.maximum(2.0 * a * rp, _TINY))
+    f = arc * ds * half[..., None] * jnp.cos(phi)
+    area = hw * jnp.sum(w * f, axis=-1)
+    return jnp.where((half > 0.0) & (p1 > p0), jnp.maximum(area, 0.0), 0.0)
+
+
+def _side_area(r, h, rho, z, big_r):
+    """Area of the side ``{rho = r, |z| <= h}`` inside balls at ``(rho, z)`` (axial distance,
+    height), in^2."""
+    gap = r - rho
+    half = jnp.sqrt(jnp.maximum((big_r - jnp.abs(gap)) * (big_r + jnp.abs(gap)), 0.0))
+    ring = lambda t: (jnp.full_like(t, r), t, jnp.ones_like(t))
+    return _band_area(ring, -h, h, z, half, rho, z, big_r * big_r)
+
+
+def _hemisphere_area(r, h, rho, z, big_r):
+    """Area of the hemisphere ``|x - (0, 0, h)| = r, z >= h`` inside balls at ``(rho, z)``,
+    in^2 (the band of latitudes ``alpha in [0, pi/2]`` around ``+z``)."""
+    dz = z - h
+    dist = jnp.sqrt(rho * rho + dz * dz)
+    beta = jnp.arctan2(rho, dz)                             # polar angle of the ball centre
+    gap = jnp.abs(r - dist)
+    cos0 = (r * r + dist * dist - big_r * big_r) / jnp.maximum(2.0 * r * dist, _TINY)
+    theta0 = jnp.where(dist > 1e-9, _safe_acos(cos0), jnp.where(big_r > r, math.pi, 0.0))
+    theta0 = jnp.where(gap < big_r, theta0, 0.0)
+    ring = lambda t: (r * jnp.sin(t), h + r * jnp.cos(t), jnp.full_like(t, r))
+    zero = jnp.zeros_like(rho)
+    return _band_area(ring, zero, zero + 0.5 * math.pi, beta, theta0, rho, z, big_r * big_r)
+
+
+def _golden_min(f, iterations: int = _GOLDEN):
+    """Smallest value of a unimodal ``f(t)`` over ``t in [0, 1]`` (golden-section search plus
+    both ends; ``f`` maps ``[...]`` parameters to ``[...]`` values)."""
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    f0 = f(jnp.zeros(()))
+    lo, hi = jnp.zeros_like(f0), jnp.ones_like(f0)
+    x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+    f1, f2 = f(x1), f(x2)
+    def step(_, state):
+        lo, hi, x1, x2, f1, f2 = state
+        left = f1 < f2
+        lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
+        new = jnp.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
+        fn = f(new)
+        x1, x2 = jnp.where(left, new, x2), jnp.where(left, x1, new)
+        f1, f2 = jnp.where(left, fn, f2), jnp.where(left, f1, fn)
+        return lo, hi, x1, x2, f1, f2
+
+    lo, hi, x1, x2, f1, f2 = jax.lax.fori_loop(0, iterations, step,
+                                               (lo, hi, x1, x2, f1, f2))
+    return jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(f0, f(jnp.ones(()))))
+
+
+# ----------------------------------------------------------------------------- drawing
+
+
+def _revolve(profile, n: int = 32):
+    """Triangulated surface of revolution about ``z`` of a profile ``[(rho, z), ...]`` from the
+    bottom up (``rho = 0``: a pole): ``(vertices [V, 3], faces)``, faces counter-clockwise
+    seen from outside."""
+    ang = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    verts, rings = [], []
+    for rho, z in profile:
+        start = len(verts)
+        if rho == 0.0:
+            verts.append([0.0, 0.0, z])
+            rings.append([start] * n)
+        else:
+            verts.extend([rho * np.cos(a), rho * np.sin(a), z] for a in ang)
+            rings.append(list(range(start, start + n)))
+    faces = []
+    for lo, up in zip(rings[:-1], rings[1:], strict=True):
+        for j in range(n):
+            k = (j + 1) % n
+            quad = [lo[j], lo[k], up[k], up[j]]
+            tri = [v for i, v in enumerate(quad) if v not in quad[:i]]
+            if len(tri) == 4:
+                faces += [[quad[0], quad[1], quad[2]], [quad[0], quad[2], quad[3]]]
+            elif len(tri) == 3:
+                faces.append(tri)
+    return np.asarray(verts, float), faces
+
+
+def _arc(r, z0, a0, a1, n):
+    """Profile points of a circle of radius ``r`` about ``(0, z0)`` from polar angle ``a0`` to
+    ``a1`` (measured from ``+z``)."""
+    return [(abs(r * np.sin(a)) if abs(np.sin(a)) > 1e-12 else 0.0, z0 + r * np.cos(a))
+            for a in np.linspace(a0, a1, n)]
+
+
+# ----------------------------------------------------------------------------- the base
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _compiled(obj, method: str, *args):
+    """``obj.method(*args)`` as one compiled program (eager calls of the point queries would
+    dispatch their loops op by op)."""
+    return getattr(obj, method)(*args)
+
+
+class _Primitive:
+    """The interface of :class:`~jaxgrasp.objects.GraspObject` from five object-frame
+    functions of each shape: ``_sdf``, ``_closest`` (closest point, outward normal, signed
+    distance), ``_area``, ``_planes`` and ``_margin`` (arrays ``[..., 3]``)."""
+
+    _fields: tuple[str, ...] = ()
+    kind = ""
+
+    def _init_pose(self, position, rotation):
+        if rotation is None:
+            rotation = np.eye(3)
+        _check_pose(type(self).__name__, position, rotation)
+        self.position = jnp.asarray(position, _dtype())
+        self.rotation = jnp.asarray(rotation, _dtype())
+
+    # -- frames
+    def to_local(self, points):
+        """Object-frame coordinates ``R^T (x - c)`` of hand-frame points ``[..., 3]``."""
+        return (points - self.position) @ self.rotation
+
+    def to_hand(self, local):
+        """Hand-frame coordinates ``R x + c`` of object-frame points ``[..., 3]``."""
+        return local @ self.rotation.T + self.position
+
+    # -- description
+    @property
+    def center(self) -> jax.Array:
+        """``[3]`` the shape's centre (the torque reference of the metrics), in."""
+        return self.position
+
+    # -- point queries (each one compiled program; traced inline inside an outer jit)
+    def signed_distance(self, points):
+        """Exact signed distance ``[...]`` (in; negative inside) of points ``[..., 3]``."""
+        return _compiled(self, "_signed_distance_impl", points)
+
+    def closest_point(self, points):
+        """Closest surface point ``[..., 3]`` (hand frame) of points ``[..., 3]``."""
+        return _compiled(self, "_closest_point_impl", points)
+
+    def surface_normal(self, points):
+        """Unit outward normal ``[..., 3]`` (hand frame) at each point's closest surface
+        point."""
+        return _compiled(self, "_surface_normal_impl", points)
+
+    def sphere_area(self, centers, radius):
+        """Surface area (in^2) inside spheres at ``centers [..., 3]`` of ``radius`` (in)."""
+        return _compiled(self, "_sphere_area_impl", centers, radius)
+
+    def contact_planes(self, centers, radius, depth=0.0):
+        """Surface planes ``[...]`` (float) that spheres reach ``depth`` into (module
+        docstring)."""
+        return _compiled(self, "_contact_planes_impl", centers, radius, depth)
+
+    def fingertip_contacts(self, tips, radius, touch_tolerance=0.0):
+        """``(points [F, 3], inward normals [F, 3], active [F])`` of fingertip spheres at
+        ``tips [F, 3]``: the closest surface point, minus the outward normal there, and
+        whether the signed distance is below ``radius + touch_tolerance`` (float32)."""
+        return _compiled(self, "_fingertip_contacts_impl", tips, radius, touch_tolerance)
+
+    def contact_margin(self, tips):
+        """``[F]`` distance (in) on the surface from each fingertip's contact to the nearest
+        rim, at most :data:`MARGIN_CAP`."""
+        return _compiled(self, "_contact_margin_impl", tips)
+
+    def _signed_distance_impl(self, points):
+        """Exact signed distance ``[...]`` (in; negative inside) of points ``[..., 3]``."""
+        return self._sdf(self.to_local(points))
+
+    def _closest_point_impl(self, points):
+        """Closest surface point ``[..., 3]`` (hand frame) of points ``[..., 3]``."""
+        c, _, _ = self._closest(self.to_local(points))
+        return self.to_hand(c)
+
+    def _surface_normal_impl(self, points):
+        """Unit outward normal ``[..., 3]`` (hand frame) at each point's closest surface
+        point."""
+        _, n, _ = self._closest(self.to_local(points))
+        return n @ self.rotation.T
+
+    def _sphere_area_impl(self, centers, radius):
+        """Surface area (in^2) inside spheres at ``centers [..., 3]`` of ``radius`` (in)."""
+        p = self.to_local(centers)
+        r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
+        return self._area(p, r)
+
+    def _contact_planes_impl(self, centers, radius, depth=0.0):
+        """Surface planes ``[...]`` (float) that spheres reach ``depth`` into (module
+        docstring)."""
+        p = self.to_local(centers)
+        r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
+        return self._planes(p, jnp.square(jnp.maximum(r - depth, 0.0)))
+
+    def _fingertip_contacts_impl(self, tips, radius, touch_tolerance=0.0):
+        """``(points [F, 3], inward normals [F, 3], active [F])`` of fingertip spheres at
+        ``tips [F, 3]``: the closest surface point, minus the outward normal there, and
+        whether the signed distance is below ``radius + touch_tolerance`` (float32)."""
+        p = self.to_local(jnp.asarray(tips, jnp.float32))
+        c, n, sdf = self._closest(p)
+        rad = jnp.broadcast_to(jnp.asarray(radius, jnp.float32), sdf.shape)
+        points = self.to_hand(c).astype(jnp.float32)
+        normals = -(n @ self.rotation.T).astype(jnp.float32)
+        return points, normals, sdf < rad + touch_tolerance
+
+    def _contact_margin_impl(self, tips):
+        """``[F]`` distance (in) on the surface from each fingertip's contact to the nearest
+        rim, at most :data:`MARGIN_CAP`."""
+        return jnp.minimum(self._margin(self.to_local(jnp.asarray(tips, jnp.float32))),
+                           MARGIN_CAP).astype(jnp.float32)
+
+    # -- the fitness's shared query
+    def sphere_query(self, centres, directions, radius) -> ShapeQuery:
+        """:class:`ShapeQuery` of spheres at ``centres`` (3-tuple of ``[F]``, hand frame) with
+        distal ``directions`` (3-tuple of ``[F]``) and ``radius`` (``[]`` or ``[F]``)."""
+        p = self.to_local(_stack(centres))
+        u = _stack(directions) @ self.rotation
+        r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
+        _, n, sdf = self._closest(p)
+        return ShapeQuery(p, u, r, sdf, n)
+
+    def query_signed_distance(self, query: ShapeQuery):
+        """``[F]`` signed distance of each sphere centre, in."""
+        return query.sdf
+
+    def query_surface_distance2(self, query: ShapeQuery):
+        """``[F]`` squared distance from each centre to the surface, in^2."""
+        return jnp.square(query.sdf)
+
+    def query_planes_within(self, query: ShapeQuery, reach2):
+        """``[F]`` surface planes closer than ``sqrt(reach2)`` to each centre (float)."""
+        return self._planes(query.p, reach2)
+
+    def query_sphere_area(self, query: ShapeQuery, radius, assume_thick=False):
+        """``[]`` total surface area inside the spheres, in^2 (``assume_thick`` is a box
+        promise, unused here)."""
+        del radius, assume_thick
+        return jnp.sum(self._area(query.p, query.radius))
+
+    def query_normal_split(self, query: ShapeQuery):
+        """``((u . n)^2, |u - (u . n) n|^2)``, each ``[F]``, of the distal directions against
+        the outward normal at each centre's closest point."""
+        un = jnp.sum(query.u * query.normal, axis=-1)
+        un2 = un * un
+        return un2, jnp.maximum(jnp.sum(query.u * query.u, axis=-1) - un2, 0.0)
+
+    def segment_signed_distance_c(self, a, b, end_trim=None):
+        """Smallest signed distance (in) of segments ``a -> b`` (hand frame, component form) to
+        the shape; ``end_trim`` (in) shortens each segment at ``b``.  Exact for a sphere and a
+        capsule; golden-section search of the (convex) signed distance along the segment for
+        a cylinder and an ellipsoid (parameter error ``0.618^24`` of the length)."""
+        la, lb = self._local_segment(a, b, end_trim)
+        return self._segment_sdf(la, lb)
+
+    def segment_gap2_c(self, a, b, end_trim=None):
+        """Squared outside distance (in^2, 0 when touching or inside) of segments ``a -> b``
+        to the shape (:meth:`segment_signed_distance_c`)."""
+        return jnp.square(jnp.maximum(self.segment_signed_distance_c(a, b, end_trim), 0.0))
+
+    def _local_segment(self, a, b, end_trim):
+        a, b = _stack(a), _stack(b)
+        if end_trim is not None:
+            length = jnp.linalg.norm(b - a, axis=-1, keepdims=True)
+            keep = jnp.maximum(1.0 - jnp.asarray(end_trim)[..., None]
+                               / jnp.maximum(length, 1e-9), 0.0)
+            b = a + keep * (b - a)
+        return self.to_local(a), self.to_local(b)
+
+    def _segment_sdf(self, a, b):
+        return _golden_min(lambda t: self._sdf(a + t[..., None] * (b - a)))
+
+    def _planes(self, p, reach2):
+        return (jnp.square(self._sdf(p)) < reach2).astype(p.dtype)
+
+    def _margin(self, p):
+        return jnp.full(p.shape[:-1], MARGIN_CAP, p.dtype)
+
+    def _geometry(self, dims, local_verts, faces, label, volume):
+        pos = np.asarray(self.position, float).reshape(3)
+        rot = np.asarray(self.rotation, float).reshape(3, 3)
+        verts = local_verts @ rot.T + pos
+        return ObjectGeometry(self.kind, pos, rot, dims, verts, faces, label, volume=volume)
+
+    # -- pytree
+    def tree_flatten(self):
+        return tuple(getattr(self, f) for f in self._fields), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        obj = object.__new__(cls)
+        for name, value in zip(cls._fields, children, strict=True):
+            setattr(obj, name, value)
+        return obj
+
+    def __repr__(self) -> str:
+        def fmt(x):
+            try:
+                return np.array2string(np.asarray(x), precision=4, separator=", ")
+            except Exception:  # tracers
+                return repr(x)
+
+        return (f"{type(self).__name__}("
+                + ", ".join(f"{f}={fmt(getattr(self, f))}" for f in self._fields) + ")")
+
+
+# ----------------------------------------------------------------------------- sphere
+
+
+@jax.tree_util.register_pytree_node_class
+class Sphere(_Primitive):
+    """A sphere.
+
+    Args:
+        radius: ``[]`` radius, in.
+        position: ``[3]`` centre in the hand frame, in.
+
+    Raises:
+        ValueError: a zero, negative, NaN or infinite radius, or a non-finite position.
+    """
+
+    _fields = ("radius", "position", "rotation")
+    kind = "sphere"
+
+    def __init__(self, radius, position=(0.0, 0.0, 0.0), rotation=None):
+        _check_dims("Sphere", "radius", radius, None)
+        self.radius = jnp.asarray(radius, _dtype())
+        self._init_pose(position, rotation)
+
+    def torque_scale(self):
+        """``[]`` the radius (the largest centre-surface distance), in (float32)."""
+        return jnp.asarray(self.radius, jnp.float32)
+
+    def geometry(self) -> ObjectGeometry:
+        """:class:`~jaxgrasp.objects.ObjectGeometry` (a UV sphere of 32 x 15 quads)."""
+        r = float(self.radius)
+        verts, faces = _revolve(_arc(r, 0.0, np.pi, 0.0, 17))
+        return self._geometry({"radius": r}, verts, faces, f"sphere r {r:.3g} in",
+                              4.0 / 3.0 * np.pi * r**3)
+
+    def _sdf(self, p):
+        return jnp.linalg.norm(p, axis=-1) - self.radius
+
+    def _closest(self, p):
+        n = _unit(p, (0.0, 0.0, 1.0))
+        return self.radius * n, n, self._sdf(p)
+
+    def _area(self, p, big_r):
+        return sphere_cap_area(self.radius, jnp.linalg.norm(p, axis=-1), big_r)
+
+    def _segment_sdf(self, a, b):
+        zero = jnp.zeros_like(a[..., 0])
+        d2 = point_segment_distance2_c((zero, zero, zero), tuple(a[..., i] for i in range(3)),
+                                       tuple(b[..., i] for i in range(3)))
+        return jnp.sqrt(d2) - self.radius
+
+
+# ----------------------------------------------------------------------------- cylinder
+
+
+@jax.tree_util.register_pytree_node_class
+class Cylinder(_Primitive):
+    """A solid circular cylinder about the object-frame ``z`` axis, centred at ``position``.
+
+    Args:
+        radius: ``[]`` radius, in.
+        height: ``[]`` full length along the axis, in.
+        position: ``[3]`` centre in the hand frame, in.
+        rotation: ``[3, 3]`` hand-from-object rotation (default identity).
+
+    Raises:
+        ValueError: a zero, negative, NaN or infinite dimension, or a bad pose.
+    """
+
+    _fields = ("radius", "height", "position", "rotation")
+    kind = "cylinder"
+
+    def __init__(self, radius, height, position=(0.0, 0.0, 0.0), rotation=None):
+        _check_dims("Cylinder", "radius", radius, None)
+        _check_dims("Cylinder", "height", height, None)
+        self.radius = jnp.asarray(radius, _dtype())
+        self.height = jnp.asarray(height, _dtype())
+        self._init_pose(position, rotation)
+
+    def torque_scale(self):
+        """``[]`` the largest centre-surface distance ``sqrt(r^2 + (H/2)^2)``, in."""
+        return jnp.hypot(self.radius, self.height / 2.0).astype(jnp.float32)
+
+    def geometry(self) -> ObjectGeometry:
+        """:class:`~jaxgrasp.objects.ObjectGeometry` (32 side quads, two fans)."""
+        r, hh = float(self.radius), float(self.height)
+        verts, faces = _revolve([(0.0, -hh / 2), (r, -hh / 2), (r, hh / 2), (0.0, hh / 2)])
+        return self._geometry({"radius": r, "height": hh}, verts, faces,
+                              f"cylinder r {r:.3g} h {hh:.3g} in", np.pi * r * r * hh)
+
+    def _parts(self, p):
+        rho = jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+        return rho, p[..., 2], self.height / 2.0
+
+    def _sdf(self, p):
+        rho, z, h = self._parts(p)
+        qr, qz = rho - self.radius, jnp.abs(z) - h
+        out = jnp.sqrt(jnp.square(jnp.maximum(qr, 0.0)) + jnp.square(jnp.maximum(qz, 0.0)))
+        return out + jnp.minimum(jnp.maximum(qr, qz), 0.0)
+
+    def _regions(self, p):
+        rho, z, h = self._parts(p)
+        r = self.radius
+        qr, qz = rho - r, jnp.abs(z) - h
+        inside = (qr <= 0.0) & (qz <= 0.0)
+        side = jnp.where(inside, qr >= qz, (qr > 0.0) & (qz <= 0.0))   # on the side
+        cap = jnp.where(inside, qr < qz, (qz > 0.0) & (qr <= 0.0))     # on a cap
+        rho_c = jnp.where(side, r, jnp.minimum(rho, r))
+        z_c = jnp.where(cap, jnp.sign(z) * h, jnp.clip(z, -h, h))
+        z_c = jnp.where(cap & (z == 0.0), h, z_c)
+        return rho, z, h, rho_c, z_c, side, cap
+
+    def _closest(self, p):
+        rho, z, h, rho_c, z_c, side, cap = self._regions(p)
+        e = _unit(jnp.stack([p[..., 0], p[..., 1], jnp.zeros_like(z)], -1), (1.0, 0.0, 0.0))
+        c = jnp.concatenate([e[..., :2] * rho_c[..., None], z_c[..., None]], -1)
+        zs = jnp.where(z_c >= 0.0, 1.0, -1.0)
+        face = jnp.where(side[..., None], e, jnp.stack([0.0 * z, 0.0 * z, zs], -1))
+        diff = p - c
+        d2 = jnp.sum(diff * diff, -1, keepdims=True)
+        outside = (self._sdf(p) > 0.0)[..., None] & (d2 > 1e-24)
+        n = jnp.where(outside, diff / jnp.sqrt(jnp.where(d2 > 0, d2, 1.0)), face)
+        return c, n, self._sdf(p)
+
+    def _area(self, p, big_r):
+        rho, z, h = self._parts(p)
+        r = self.radius
+        area = _side_area(r, h, rho, z, big_r)
+        for z0 in (h, -h):
+            dz = z - z0
+            area = area + disc_disc_area((big_r - jnp.abs(dz)) * (big_r + jnp.abs(dz)), r, rho)
+        return area
+
+    def _planes(self, p, reach2):
+        rho, z, h = self._parts(p)
+        r = self.radius
+        out_r2 = jnp.square(jnp.maximum(rho - r, 0.0))
+        side = jnp.square(rho - r) + jnp.square(jnp.maximum(jnp.abs(z) - h, 0.0))
+        top = jnp.square(z - h) + out_r2
+        bottom = jnp.square(z + h) + out_r2
+        return sum((d2 < reach2).astype(p.dtype) for d2 in (side, top, bottom))
+
+    def _margin(self, p):
+        _, _, h, rho_c, z_c, side, _ = self._regions(p)
+        return jnp.where(side, h - jnp.abs(z_c), self.radius - rho_c)
+
+
+# ----------------------------------------------------------------------------- capsule
+
+
+@jax.tree_util.register_pytree_node_class
+class Capsule(_Primitive):
+    """A capsule: the points within ``radius`` of the axis segment ``z in [-H/2, H/2]``.
+
+    Args:
+        radius: ``[]`` radius, in.
+        height: ``[]`` length ``H`` of the cylindrical part (MuJoCo's ``2 * half-length``), in.
+        position: ``[3]`` centre in the hand frame, in.
+        rotation: ``[3, 3]`` hand-from-object rotation (default identity).
+
+    Raises:
+        ValueError: a zero, negative, NaN or infinite dimension, or a bad pose.
+    """
+
+    _fields = ("radius", "height", "position", "rotation")
+    kind = "capsule"
+
+    def __init__(self, radius, height, position=(0.0, 0.0, 0.0), rotation=None):
+        _check_dims("Capsule", "radius", radius, None)
+        _check_dims("Capsule", "height", height, None)
+        self.radius = jnp.asarray(radius, _dtype())
+        self.height = jnp.asarray(height, _dtype())
+        self._init_pose(position, rotation)
+
+    def torque_scale(self):
+        """``[]`` the largest centre-surface distance ``H/2 + r``, in."""
+        return (self.height / 2.0 + self.radius).astype(jnp.float32)
+
+    def geometry(self) -> ObjectGeometry:
+        """:class:`~jaxgrasp.objects.ObjectGeometry` (a side and two UV hemispheres)."""
+        r, hh = float(self.radius), float(self.height)
+        profile = _arc(r, -hh / 2, np.pi, np.pi / 2, 9) + _arc(r, hh / 2, np.pi / 2, 0.0, 9)
+        verts, faces = _revolve(profile)
+        return self._geometry({"radius": r, "height": hh}, verts, faces,
+                              f"capsule r {r:.3g} h {hh:.3g} in",
+                              np.pi * r * r * hh + 4.0 / 3.0 * np.pi * r**3)
+
+    def _axis_point(self, p):
+        h = self.height / 2.0
+        z = jnp.clip(p[..., 2], -h, h)
+        return jnp.stack([jnp.zeros_like(z), jnp.zeros_like(z), z], -1)
+
+    def _sdf(self, p):
+        return jnp.linalg.norm(p - self._axis_point(p), axis=-1) - self.radius
+
+    def _closest(self, p):
+        a = self._axis_point(p)
+        n = _unit(p - a, (1.0, 0.0, 0.0))
+        return a + self.radius * n, n, self._sdf(p)
+
+    def _area(self, p, big_r):
+        rho = jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
+        z, h, r = p[..., 2], self.height / 2.0, self.radius
+        return (_side_area(r, h, rho, z, big_r) + _hemisphere_area(r, h, rho, z, big_r)
+                + _hemisphere_area(r, h, rho, -z, big_r))
+
+    def _segment_sdf(self, a, b):
+        h = self.height / 2.0
+        zero = jnp.zeros_like(a[..., 0])
+        d2 = segment_distance2_c(tuple(a[..., i] for i in range(3)),
+                                 tuple(b[..., i] for i in range(3)),
+                                 (zero, zero, zero - h), (zero, zero, zero + h))
+        return jnp.sqrt(d2) - self.radius
+
+
+# ----------------------------------------------------------------------------- ellipsoid
+
+
+def ellipsoid_closest(radii, y):
+    """Closest point of the ellipsoid ``sum (x_i / a_i)^2 = 1`` to object-frame points.
+
+    Eberly ("Distance from a point to an ellipse, an ellipsoid, or a hyperellipsoid"): with
+    ``|y|`` in the first octant the closest point is ``x_i = a_i^2 y_i / (t + a_i^2)`` where
+    ``t`` solves ``F(t) = sum (a_i y_i / (t + a_i^2))^2 = 1``, ``F`` decreasing.  In the
+    variable ``s = t + a_min^2 > 0`` (float32-safe: no cancellation near ``-a_min^2``) the root
+    is bracketed by ``[a_min y_min, |a y|]``; :data:`_ROOT_BISECTIONS` bisection steps and two
+    clipped Newton steps reach float32 resolution.  A point on the plane ``y_min = 0`` whose
+    root lies at ``s = 0`` (inside, on the medial disc) takes ``x_min`` from the surface
+    equation.  ``radii [3]``, ``y [..., 3]`` -> ``(x [..., 3], outward normal [..., 3])``.
+    """
+    a = radii
+    a2 = a * a
+    amin = jnp.min(a)
+    onehot = (jnp.arange(3) == jnp.argmin(a)).astype(y.dtype)
+    c = a2 - amin * amin
+    ay = jnp.abs(y)
+    k = a * ay                                                 # [..., 3]
+    ymin = jnp.sum(ay * onehot, -1)
+    lo = amin * ymin
+    hi = jnp.maximum(jnp.sqrt(jnp.sum(k * k, -1)), lo)
+
+    def terms(s):
+        return k / jnp.maximum(s[..., None] + c, _TINY)
+
+    def fval(s):
+        return jnp.sum(jnp.square(terms(s)), -1) - 1.0
+
+    def bisect(_, bracket):
+        lo, hi = bracket
+        m = 0.5 * (lo + hi)
+        pos = fval(m) > 0.0
+        return jnp.where(pos, m, lo), jnp.where(pos, hi, m)
+
+    lo, hi = jax.lax.fori_loop(0, _ROOT_BISECTIONS, bisect, (lo, hi))
+
+    def newton(_, s):
+        q = terms(s)
+        f = jnp.sum(q * q, -1) - 1.0
+        df = -2.0 * jnp.sum(q * q / jnp.maximum(s[..., None] + c, _TINY), -1)
+        step = jnp.where(df < 0.0, f / jnp.where(df < 0.0, df, -1.0), 0.0)
+        return jnp.clip(s - step, lo, hi)
+
+    s = jax.lax.fori_loop(0, 2, newton, 0.5 * (lo + hi))
+    x = a2 * ay / jnp.maximum(s[..., None] + c, _TINY)
+    rest = jnp.sum(jnp.square(x / a) * (1.0 - onehot), -1)
+    from_surface = amin * jnp.sqrt(jnp.maximum(1.0 - rest, 0.0))
+    direct = jnp.sum(x * onehot, -1)
+    rest0 = jnp.sum(jnp.square(k / jnp.maximum(c, _TINY)) * (1.0 - onehot), -1)
+    x_min = jnp.where(ymin > 0.0, direct, jnp.where(rest0 > 1.0, 0.0, from_surface))
+    x = jnp.where(onehot > 0, x_min[..., None], x)
+    x = jnp.where(y < 0.0, -x, x)
+    return x, _unit(x / a2, (0.0, 0.0, 1.0))
+
+
+@jax.tree_util.register_pytree_node_class
+class Ellipsoid(_Primitive):
+    """A solid ellipsoid ``sum (x_i / a_i)^2 <= 1`` in the object frame.
+
+    Args:
+        radii: ``[3]`` semi-axes ``(a, b, c)`` along the object-frame axes, in.
+        position: ``[3]`` centre in the hand frame, in.
+        rotation: ``[3, 3]`` hand-from-object rotation (default identity).
+
+    The closest point (:func:`ellipsoid_closest`) is float32-exact: its measured distance
+    error is a few 1e-6 in for radii of inches.  The sphere area is a quadrature
+    (:data:`ELLIPSOID_DIRECTIONS` x :data:`ELLIPSOID_NODES` nodes) over the part of the surface
+    inside the sphere, assumed star-shaped around the contact (true while the sphere radius
+    is below the smallest radius of curvature).
+
+    Raises:
+        ValueError: a zero, negative, NaN or infinite radius, or a bad pose.
+    """
+
+    _fields = ("radii", "position", "rotation")
+    kind = "ellipsoid"
+
+    def __init__(self, radii, position=(0.0, 0.0, 0.0), rotation=None):
+        _check_dims("Ellipsoid", "radii", radii, 3)
+        self.radii = jnp.asarray(radii, _dtype())
+        self._init_pose(position, rotation)
+
+    def torque_scale(self):
+        """``[]`` the largest semi-axis, in."""
+        return jnp.max(self.radii).astype(jnp.float32)
+
+    def geometry(self) -> ObjectGeometry:
+        """:class:`~jaxgrasp.objects.ObjectGeometry` (a scaled UV sphere)."""
+        radii = np.asarray(self.radii, float).reshape(3)
+        verts, faces = _revolve(_arc(1.0, 0.0, np.pi, 0.0, 17))
+        label = "ellipsoid " + " x ".join(f"{v:.3g}" for v in radii) + " in (semi-axes)"
+        return self._geometry({"radii": radii}, verts * radii, faces, label,
+                              4.0 / 3.0 * np.pi * float(np.prod(radii)))
+
+    def _sdf(self, p):
+        _, _, sdf = self._closest(p)
+        return sdf
+
+    def _closest(self, p):
+        x, n = ellipsoid_closest(self.radii, p)
+        dist = jnp.linalg.norm(p - x, axis=-1)
+        inside = jnp.sum(jnp.square(p / self.radii), -1) < 1.0
+        return x, n, jnp.where(inside, -dist, dist)
+
+    def _area(self, p, big_r):
+        a = self.radii
+        x, _, sdf = self._closest(p)
+        w0 = x / a                                              # the contact on the unit sphere
+        helper = jnp.where(jnp.abs(w0[..., :1]) < 0.9, jnp.asarray([1.0, 0.0, 0.0], p.dtype),
+                           jnp.asarray([0.0, 1.0, 0.0], p.dtype))
+        e1 = _unit(jnp.cross(w0, helper), (1.0, 0.0, 0.0))
+        e2 = jnp.cross(w0, e1)
+        chord = (big_r + jnp.abs(sdf)) / (2.0 * jnp.min(a))
+        g_hi = 2.0 * jnp.arcsin(jnp.clip(chord, 0.0, 1.0))     # no ball point beyond it
+        psi = jnp.arange(ELLIPSOID_DIRECTIONS, dtype=p.dtype) * (2.0 * math.pi
+                                                                 / ELLIPSOID_DIRECTIONS)
+        dirs = (jnp.cos(psi)[:, None] * e1[..., None, :]
+                + jnp.sin(psi)[:, None] * e2[..., None, :])     # [..., D, 3]
+        w0d, pd, r2 = w0[..., None, :], p[..., None, :], jnp.square(big_r)[..., None]
+
+        def f(g):                                               # [..., D] -> [..., D]
+            w = jnp.cos(g)[..., None] * w0d + jnp.sin(g)[..., None] * dirs
+            return jnp.sum(jnp.square(w * a - pd), -1) - r2
+
+        lo = jnp.zeros_like(dirs[..., 0])
+        hi = jnp.broadcast_to(g_hi[..., None], lo.shape)
+        f_lo, f_hi = f(lo), f(hi)
+        whole = f_hi <= 0.0
+        def bisect(_, state):
+            lo, f_lo, hi, f_hi = state
+            m = 0.5 * (lo + hi)
+            fm = f(m)
+            inside = fm <= 0.0
+            return (jnp.where(inside, m, lo), jnp.where(inside, fm, f_lo),
+                    jnp.where(inside, hi, m), jnp.where(inside, f_hi, fm))
+
+        lo, f_lo, hi, f_hi = jax.lax.fori_loop(0, _BISECTIONS, bisect, (lo, f_lo, hi, f_hi))
+        span = f_hi - f_lo
+        g_max = lo + (hi - lo) * jnp.clip(-f_lo / jnp.where(span > 0, span, 1.0), 0.0, 1.0)
+        g_max = jnp.where(whole, hi, g_max)
+        x_n = jnp.asarray(_EL_X, p.dtype)
+        w_n = jnp.asarray(_EL_W, p.dtype)
+        g = 0.5 * g_max[..., None] * (x_n + 1.0)               # [..., D, N]
+        w = (jnp.cos(g)[..., None] * w0d[..., None, :]
+             + jnp.sin(g)[..., None] * dirs[..., None, :])      # [..., D, N, 3]
+        element = jnp.prod(a) * jnp.linalg.norm(w / a, axis=-1) * jnp.sin(g)
+        radial = 0.5 * g_max * jnp.sum(w_n * element, -1)       # [..., D]
+        area = jnp.sum(radial, -1) * (2.0 * math.pi / ELLIPSOID_DIRECTIONS)
+        return jnp.where(jnp.abs(sdf) < big_r, area, 0.0)

@@ -1,0 +1,222 @@
+"""Primitives (sphere, cylinder, capsule, ellipsoid): exact geometry against float64 brute
+force, sphere areas within 2 % of pi R^2, the contact-plane rule, jit/vmap, the fitness."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _reference import closest_point_ref, patch_area_in_ball_ref, random_rotations, shape_patches
+
+from jaxgrasp.objects import GraspObject
+from jaxgrasp.shapes import Capsule, Cylinder, Ellipsoid, Sphere
+
+ROT = random_rotations(1, 11)[0]
+POS = np.array([0.3, -0.2, 3.0])
+SHAPES = {
+    "sphere": (lambda: Sphere(1.2, POS), (1.2, 1.2, 1.2)),
+    "cylinder": (lambda: Cylinder(1.0, 3.0, POS, ROT), (1.0, 3.0)),
+    "capsule": (lambda: Capsule(0.8, 2.0, POS, ROT), (0.8, 2.0)),
+    "ellipsoid": (lambda: Ellipsoid((1.0, 1.6, 2.2), POS, ROT), (1.0, 1.6, 2.2)),
+}
+KINDS = list(SHAPES)
+
+
+def _inside_ref(kind, dims, p):
+    if kind in ("sphere", "ellipsoid"):
+        return np.sum((p / np.asarray(dims)) ** 2) < 1.0
+    r, h = dims[0], dims[1] / 2
+    if kind == "cylinder":
+        return np.hypot(p[0], p[1]) < r and abs(p[2]) < h
+    return np.linalg.norm(p - [0, 0, np.clip(p[2], -h, h)]) < r
+
+
+def _surface_samples(kind, dims, n, rng):
+    """Random object-frame surface points (uniform in each patch's parameters)."""
+    patches = shape_patches(kind, dims)
+    out = []
+    for i in range(n):
+        fn, _, (u0, u1), (v0, v1) = patches[i % len(patches)]
+        out.append(fn(rng.uniform(u0, u1), rng.uniform(v0, v1)))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_sdf_closest_point_normal_against_float64_brute_force(kind):
+    make, dims = SHAPES[kind]
+    obj = make()
+    assert isinstance(obj, GraspObject)
+    rng = np.random.default_rng(1)
+    surf = _surface_samples(kind, dims, 30, rng)
+    local = np.concatenate([surf + rng.normal(size=surf.shape) * 0.4,
+                            rng.uniform(-1, 1, (10, 3)) * np.max(dims)])
+    pts = local @ ROT.T + POS if kind != "sphere" else local + POS
+    rot = ROT if kind != "sphere" else np.eye(3)
+    x = jnp.asarray(pts, jnp.float32)
+    sdf = np.asarray(jax.jit(obj.signed_distance)(x))
+    cp = np.asarray(jax.jit(obj.closest_point)(x))
+    nrm = np.asarray(jax.jit(obj.surface_normal)(x))
+    patches = shape_patches(kind, dims)
+    for i, p in enumerate(local):
+        ref_c, ref_d = closest_point_ref(patches, p)
+        ref_sdf = -ref_d if _inside_ref(kind, dims, p) else ref_d
+        assert abs(sdf[i] - ref_sdf) < 5e-5, (i, sdf[i], ref_sdf)
+        got_c = rot.T @ (cp[i] - POS)
+        # the closest point is on the surface at the reference distance (ties: any of them)
+        assert abs(np.linalg.norm(got_c - p) - ref_d) < 5e-5
+        _, on = closest_point_ref(patches, got_c)
+        assert on < 5e-5
+        n = rot.T @ nrm[i]
+        assert abs(np.linalg.norm(n) - 1) < 1e-5
+        if ref_d > 1e-3:  # the normal is (x - closest) / distance, pointing outward
+            expect = (p - got_c) / ref_d * (-1 if ref_sdf < 0 else 1)
+            np.testing.assert_allclose(n, expect, atol=2e-4)
+
+
+def _area_cases(kind, dims, n, seed):
+    rng = np.random.default_rng(seed)
+    surf = _surface_samples(kind, dims, n, rng)
+    radius = rng.uniform(0.375, 0.5, n)
+    offset = rng.normal(size=(n, 3))
+    offset *= (rng.uniform(0, 0.9, n) * radius / np.linalg.norm(offset, axis=1))[:, None]
+    cents = surf + offset
+    if kind == "cylinder":  # rims too
+        r, h = dims[0], dims[1] / 2
+        ang = rng.uniform(0, 2 * np.pi, 6)
+        rims = np.stack([r * np.cos(ang), r * np.sin(ang), h * rng.choice([-1, 1], 6)], -1)
+        cents[:6] = rims + offset[:6]
+    return cents, radius
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_sphere_area_within_two_percent_of_pi_r2(kind):
+    make, dims = SHAPES[kind]
+    obj = make()
+    cents, radius = _area_cases(kind, dims, 24, 3)
+    rot = ROT if kind != "sphere" else np.eye(3)
+    x = jnp.asarray(cents @ rot.T + POS, jnp.float32)
+    got = np.asarray(jax.jit(obj.sphere_area)(x, jnp.asarray(radius, jnp.float32)))
+    patches = shape_patches(kind, dims)
+    err = []
+    for i in range(len(cents)):
+        ref = patch_area_in_ball_ref(patches, cents[i], radius[i])
+        err.append(abs(got[i] - ref) / (math.pi * radius[i] ** 2))
+    assert max(err) < 0.02, (kind, max(err))
+
+
+def test_sphere_area_special_values():
+    s = Sphere(1.0)
+    np.testing.assert_allclose(s.sphere_area(jnp.array([1.0, 0, 0]), 0.5), math.pi * 0.25,
+                               rtol=1e-5)
+    np.testing.assert_allclose(s.sphere_area(jnp.zeros(3), 2.0), 4 * math.pi, rtol=1e-6)
+    assert float(s.sphere_area(jnp.zeros(3), 0.5)) == 0.0
+    # whole surfaces inside a large sphere
+    c = Cylinder(1.0, 3.0)
+    np.testing.assert_allclose(c.sphere_area(jnp.zeros(3), 5.0), 8 * math.pi, rtol=1e-5)
+    k = Capsule(1.0, 3.0)
+    np.testing.assert_allclose(k.sphere_area(jnp.zeros(3), 5.0), 10 * math.pi, rtol=1e-5)
+    from scipy.special import elliprg
+
+    e = Ellipsoid((1.0, 1.5, 2.0))
+    total = 4 * math.pi * 3.0 * elliprg(1, 1 / 1.5**2, 1 / 4)
+    np.testing.assert_allclose(e.sphere_area(jnp.zeros(3), 5.0), total, rtol=1e-3)
+
+
+def test_contact_planes_rule():
+    r = 0.4
+    c = Cylinder(1.0, 2.0)
+    pts = jnp.array([[1.0, 0, 0], [0, 0, 1.0], [1.0, 0, 1.0], [0.7071, 0.7071, -1.0],
+                     [2.0, 0, 0]], jnp.float32)
+    np.testing.assert_array_equal(c.contact_planes(pts, r), [1, 1, 2, 2, 0])
+    for obj in (Sphere(1.0), Capsule(1.0, 2.0), Ellipsoid((1.0, 1.5, 2.0))):
+        p = jnp.array([[1.0, 0, 0], [0.0, 0, 0], [3.0, 0, 0]], jnp.float32)
+        np.testing.assert_array_equal(obj.contact_planes(p, r), [1, 0, 0])
+    # a capsule's side-hemisphere seam is smooth: one plane
+    np.testing.assert_array_equal(Capsule(1.0, 2.0).contact_planes(
+        jnp.array([[1.0, 0, 1.0]]), r), [1])
+
+
+def test_fingertip_contacts_and_margin():
+    c = Cylinder(1.0, 2.0)
+    tips = jnp.array([[1.3, 0, 0], [0, 0, 1.5], [1.2, 0, 1.2], [5.0, 0, 0]], jnp.float32)
+    pts, nrm, act = c.fingertip_contacts(tips, 0.375)
+    np.testing.assert_allclose(pts[:2], [[1, 0, 0], [0, 0, 1]], atol=1e-6)
+    np.testing.assert_allclose(nrm[:2], [[-1, 0, 0], [0, 0, -1]], atol=1e-6)
+    np.testing.assert_array_equal(act, [True, False, True, False])
+    m = c.contact_margin(tips)
+    np.testing.assert_allclose(m[:3], [1.0, 1.0, 0.0], atol=1e-6)
+    assert float(Sphere(1.0).contact_margin(tips)[0]) >= 0.2
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_segment_distances(kind):
+    obj = SHAPES[kind][0]()
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(20, 3)) * 2 + POS
+    b = a + rng.normal(size=(20, 3))
+    ac = tuple(jnp.asarray(a[:, i], jnp.float32) for i in range(3))
+    bc = tuple(jnp.asarray(b[:, i], jnp.float32) for i in range(3))
+    got = np.asarray(jax.jit(obj.segment_signed_distance_c)(ac, bc))
+    t = np.linspace(0, 1, 2001)
+    seg = a[:, None] + t[None, :, None] * (b - a)[:, None]
+    ref = np.asarray(obj.signed_distance(jnp.asarray(seg, jnp.float32))).min(axis=1)
+    np.testing.assert_allclose(got, ref, atol=2e-3)
+    assert np.all(got <= ref + 1e-5)
+    gap2 = np.asarray(obj.segment_gap2_c(ac, bc))
+    np.testing.assert_allclose(gap2, np.maximum(got, 0) ** 2, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_jit_vmap_equal_plain_and_geometry(kind):
+    obj = SHAPES[kind][0]()
+    x = jnp.asarray(np.random.default_rng(5).normal(size=(6, 3)) + POS, jnp.float32)
+    plain = obj.sphere_area(x, 0.45)
+    np.testing.assert_allclose(jax.jit(lambda o, x: o.sphere_area(x, 0.45))(obj, x), plain,
+                               rtol=1e-5, atol=1e-6)
+    batch = jax.tree.map(lambda *v: jnp.stack(v), obj, obj)
+    vm = jax.vmap(lambda o: o.signed_distance(x))(batch)
+    np.testing.assert_allclose(vm[1], obj.signed_distance(x), atol=1e-6)
+    g = obj.geometry()
+    assert g.kind == kind and g.volume > 0 and len(g.faces) > 10
+    assert np.all(np.isfinite(g.vertices))
+    # drawing vertices lie on the surface
+    np.testing.assert_allclose(obj.signed_distance(jnp.asarray(g.vertices, jnp.float32)), 0,
+                               atol=1e-4)
+    leaves, tree = jax.tree.flatten(obj)
+    assert type(jax.tree.unflatten(tree, leaves)) is type(obj)
+    assert type(obj).__name__ in repr(obj)
+
+
+@pytest.mark.parametrize("make, match", [
+    (lambda: Sphere(0.0), "radius"), (lambda: Sphere(-1.0), "radius"),
+    (lambda: Sphere(float("nan")), "radius"), (lambda: Cylinder(1.0, 0.0), "height"),
+    (lambda: Capsule(float("inf"), 1.0), "radius"), (lambda: Ellipsoid((1, 0, 1)), "radii"),
+    (lambda: Ellipsoid((1, 1)), "radii"), (lambda: Sphere(1.0, (0, np.nan, 0)), "position"),
+    (lambda: Cylinder(1.0, 1.0, rotation=2 * np.eye(3)), "rotation"),
+])
+def test_bad_inputs_raise(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_fitness_of_every_kind_is_finite():
+    from jaxgrasp.problem import GraspProblem
+
+    problem = GraspProblem()
+    q = jax.random.uniform(jax.random.key(0), (8, *problem.genome_shape),
+                           minval=problem.lower, maxval=problem.upper)
+    fit = jax.jit(jax.vmap(problem.fitness, in_axes=(0, None)))
+    for kind in KINDS:
+        value, _ = fit(q, SHAPES[kind][0]())
+        assert np.all(np.isfinite(value)), kind
+
+
+@pytest.mark.parametrize("kind", [
+    "sphere", *(pytest.param(k, marks=pytest.mark.slow) for k in KINDS if k != "sphere")])
+def test_tiny_search(kind):
+    from jaxgrasp.problem import GraspProblem
+
+    problem = GraspProblem(obj=SHAPES[kind][0]())
+    result = problem.search(10, population_size=16).run(jax.random.key(1), 10)
+    assert np.isfinite(float(result.best_fitness))
