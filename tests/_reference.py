@@ -179,3 +179,90 @@ def closest_point_ref(patches, x, n=(120, 240)):
         if res.fun < best_d:
             best, best_d = fn(res.x[0], res.x[1]), res.fun
     return best, np.sqrt(best_d)
+
+
+# ----------------------------------------------------------------------------- meshes
+
+
+def _disc_triangle_2d(r2, a, b, c):
+    """Exact area of disc(0, sqrt(r2)) ∩ 2-D triangles ``a, b, c [N, 2]`` (float64): the sum
+    over the edges of the signed area of disc ∩ (0, p, q)."""
+    total = np.zeros(len(a))
+    r = np.sqrt(r2)
+    for p, q in ((a, b), (b, c), (c, a)):
+        d = q - p
+        qa = np.sum(d * d, 1)
+        qb = np.sum(p * d, 1)
+        qc = np.sum(p * p, 1) - r2
+        disc = qb * qb - qa * qc
+        root = np.sqrt(np.maximum(disc, 0))
+        t0 = np.where(disc > 0, np.clip((-qb - root) / qa, 0, 1), 1.0)
+        t1 = np.where(disc > 0, np.clip((-qb + root) / qa, 0, 1), 1.0)
+        p0, p1 = p + t0[:, None] * d, p + t1[:, None] * d
+
+        def ang(u, v):
+            cr = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+            dt = np.sum(u * v, 1)
+            return np.where((np.abs(cr) + np.abs(dt)) > 0, np.arctan2(cr, dt), 0.0)
+
+        total += 0.5 * r * r * (ang(p, p0) + ang(p1, q)) \
+            + 0.5 * (p0[:, 0] * p1[:, 1] - p0[:, 1] * p1[:, 0])
+    return np.abs(total)
+
+
+def mesh_sphere_area_ref(triangles, centre, radius):
+    """Exact surface area of triangles ``[T, 3, 3]`` inside a ball (float64): per triangle
+    the disc of radius ``sqrt(R^2 - d^2)`` in its plane ∩ the triangle."""
+    tri = np.asarray(triangles, float)
+    c = np.asarray(centre, float)
+    o = tri[:, 0]
+    e1 = tri[:, 1] - o
+    e1 /= np.linalg.norm(e1, axis=1)[:, None]
+    n = np.cross(tri[:, 1] - o, tri[:, 2] - o)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    e2 = np.cross(n, e1)
+    d = np.sum((c - o) * n, 1)
+    r2 = radius**2 - d * d
+    hit = r2 > 0
+    if not np.any(hit):
+        return 0.0
+    proj = lambda v: np.stack([np.sum((v - c) * e1, 1), np.sum((v - c) * e2, 1)], 1)[hit]
+    return float(np.sum(_disc_triangle_2d(r2[hit], proj(tri[:, 0]), proj(tri[:, 1]),
+                                          proj(tri[:, 2]))))
+
+
+def point_triangle_distance_ref(points, triangles):
+    """Exact distance ``[P]`` from points to the nearest of triangles ``[T, 3, 3]`` (float64,
+    Ericson's closest point on a triangle by Voronoi regions, brute force)."""
+    tri = np.asarray(triangles, float)
+    out = np.empty(len(points))
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    ab, ac = b - a, c - a
+    for i, p in enumerate(np.asarray(points, float)):
+        ap, bp, cp = p - a, p - b, p - c
+        d1, d2 = np.sum(ab * ap, 1), np.sum(ac * ap, 1)
+        d3, d4 = np.sum(ab * bp, 1), np.sum(ac * bp, 1)
+        d5, d6 = np.sum(ab * cp, 1), np.sum(ac * cp, 1)
+        va = d3 * d6 - d5 * d4
+        vb = d5 * d2 - d1 * d6
+        vc = d1 * d4 - d3 * d2
+        denom = np.where(va + vb + vc == 0, 1e-300, va + vb + vc)
+        v, w = vb / denom, vc / denom
+        q = a + v[:, None] * ab + w[:, None] * ac                          # interior
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cases = [
+                ((d1 <= 0) & (d2 <= 0), a),
+                ((d3 >= 0) & (d4 <= d3), b),
+                ((d6 >= 0) & (d5 <= d6), c),
+                ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + (d1 / (d1 - d3))[:, None] * ab),
+                ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + (d2 / (d2 - d6))[:, None] * ac),
+                ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+                 b + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[:, None] * (c - b)),
+            ]
+        done = np.zeros(len(tri), bool)
+        for cond, val in cases:
+            use = cond & ~done
+            q = np.where(use[:, None], val, q)
+            done |= use
+        out[i] = np.sqrt(np.min(np.sum((p - q) ** 2, 1)))
+    return out

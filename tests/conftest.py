@@ -64,3 +64,15 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip_slow)
         if "gpu" in item.keywords and not has_gpu:
             item.add_marker(skip_gpu)
+
+
+@pytest.fixture
+def shared_objects():
+    """``pathlib.Path`` of the shared test objects (``$JAXGRASP_SHARED/objects``, default
+    ``/work/shared/objects``); the test is skipped when the folder is absent."""
+    import pathlib
+
+    root = pathlib.Path(os.environ.get("JAXGRASP_SHARED", "/work/shared")) / "objects"
+    if not root.is_dir():
+        pytest.skip(f"shared objects not found at {root} (set JAXGRASP_SHARED)")
+    return root
