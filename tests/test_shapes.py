@@ -220,3 +220,35 @@ def test_tiny_search(kind):
     problem = GraspProblem(obj=SHAPES[kind][0]())
     result = problem.search(10, population_size=16).run(jax.random.key(1), 10)
     assert np.isfinite(float(result.best_fitness))
+
+
+def test_make_object_and_describe_object(tmp_path):
+    import json
+
+    from jaxgrasp.object_kinds import KINDS as OBJECT_KINDS
+    from jaxgrasp.object_kinds import describe_object, make_object
+
+    objs = {
+        "box": make_object("box", size=(1, 2, 3), position=(0, 0, 3)),
+        "sphere": make_object("sphere", radius=1.0),
+        "cylinder": make_object("cylinder", radius=1.0, height=2.0, rotation=ROT),
+        "capsule": make_object("capsule", radius=0.5, height=2.0),
+        "ellipsoid": make_object("ellipsoid", radii=(1, 2, 3)),
+    }
+    path = tmp_path / "tri.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    objs["mesh"] = make_object("mesh", mesh=str(path), scale=0.5, unit="in")
+    assert set(objs) == set(OBJECT_KINDS)
+    for kind, obj in objs.items():
+        d = describe_object(obj)
+        json.dumps(d)
+        assert d["type"] == kind and d["unit"] == "inch"
+    assert describe_object(objs["cylinder"])["dimensions"] == {"radius": 1.0, "height": 2.0}
+    assert describe_object(objs["box"])["position"] == [0, 0, 3]
+    assert describe_object(objs["mesh"])["scale"] == 0.5
+    with pytest.raises(ValueError, match="known kinds: box, sphere"):
+        make_object("cone", radius=1)
+    with pytest.raises(ValueError, match="needs radius"):
+        make_object("sphere")
+    with pytest.raises(ValueError, match="unexpected"):
+        make_object("sphere", radius=1, size=2)
