@@ -87,3 +87,13 @@ def shared_asset():
         return base / relative
 
     return get
+
+
+@pytest.fixture
+def shared_objects():
+    """``pathlib.Path`` of the shared test objects (``<shared>/objects``, see
+    :func:`shared_dir`); the test is skipped when the folder is absent."""
+    base = shared_dir()
+    if base is None or not (base / "objects").is_dir():
+        pytest.skip("shared objects absent (set JAXGRASP_SHARED)")
+    return base / "objects"
