@@ -191,8 +191,9 @@ def make_hand(cfg: RunConfig):
 
 
 def make_object(cfg: RunConfig, hand=None):
-    """The object of ``cfg`` (kind, dimensions, pose); without a position it is placed where
-    ``hand`` reaches (:func:`jaxgrasp.placement.place_object`). ConfigError on bad input."""
+    """The object of ``cfg`` (kind, dimensions, pose; a mesh centred on its bounding box);
+    without a position it is placed where ``hand`` reaches
+    (:func:`jaxgrasp.placement.place_object`). ConfigError on bad input."""
     from jaxgrasp.object_kinds import make_object as factory
     from jaxgrasp.placement import place_object
 
@@ -200,19 +201,22 @@ def make_object(cfg: RunConfig, hand=None):
             "sphere": dict(radius=cfg.radius),
             "cylinder": dict(radius=cfg.radius, height=cfg.height),
             "capsule": dict(radius=cfg.radius, height=cfg.height),
-            "mesh": dict(path=cfg.mesh, scale=cfg.scale)}[cfg.object]
+            "mesh": dict(mesh=cfg.mesh, scale=cfg.scale)}[cfg.object]
     rotation = cfg.rotation()
     try:
-        obj = factory(cfg.object, **dims, rotation=rotation, centered=True)
-        if cfg.position is not None:
-            return factory(cfg.object, **dims, rotation=rotation, centered=True,
-                           position=cfg.position)
+        obj = factory(cfg.object, **dims, rotation=rotation)
         verts = np.asarray(obj.geometry().vertices, np.float64)
-        position = place_object(hand, verts)
-        return factory(cfg.object, **dims, rotation=rotation, centered=True,
-                       position=tuple(float(v) for v in position))
+        # the object's centre: a primitive's origin, a mesh's bounding-box centre
+        centre = ((verts.min(axis=0) + verts.max(axis=0)) / 2 if cfg.object == "mesh"
+                  else np.zeros(3))
+        if cfg.position is not None:
+            target = np.asarray(cfg.position, np.float64)
+        else:
+            target = place_object(hand, verts - centre)
+        return factory(cfg.object, **dims, rotation=rotation,
+                       position=tuple(float(v) for v in target - centre))
     except (ValueError, OSError) as e:
-        raise ConfigError(str(e)) from None
+        raise ConfigError(str(e).rstrip(".")) from None
 
 
 def fitness_params(cfg: RunConfig, hand):
@@ -282,12 +286,14 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
         q = search.genome(state.best_genome)
         r = problem.report(q)
     joints_q, seen = problem.pose(q)
+    seen = seen.geometry()  # its pose in the hand frame
     hand, info = problem.hand, problem.hand.info
     evaluations = int(state.evaluations if restarts is None else np.sum(restarts.evaluations))
     tips = np.asarray(r["fingertips"], float)
     radii = np.asarray(fingertip_radii(hand), float)
     names = list(info.fingertip_names) or [f"fingertip{i}" for i in range(len(tips))]
     obj = describe_object(problem.obj)
+    obj.update(obj.pop("dimensions", {}))  # size, radius, ... beside type, as for a box
     result = {
         "jaxgrasp_version": jaxgrasp.__version__, "jax_version": jax.__version__,
         "device": str(jax.devices()[0].device_kind), "preset": cfg.preset,

@@ -80,6 +80,7 @@ __all__ = [
     "link_radii",
     "HANDS",
     "get_hand",
+    "joint_mapping",
     "shadow_hand",
     "shadow_gym_hand",
     "shadow_model_path",
@@ -549,3 +550,25 @@ def get_hand(name: str, fingertips: Sequence[str] | None = None) -> Hand:
     if factory is salisbury_hand:
         raise ValueError("fingertips can only be chosen for a hand read from MJCF")
     return factory(fingertips=fingertips)
+
+
+def joint_mapping(hand: Hand, q) -> dict[str, float]:
+    """Every named joint of the hand -> its angle (rad) for genome ``q [F, J]``: the searched
+    joints, the coupled ones as their coupling sets them, and the held ones
+    (``info.fixed_joints``).  A hand read from MJCF: :func:`jaxgrasp.mjcf.joint_mapping` (its
+    hinge and held slide joints, by their MJCF names)."""
+    if hand.info.model_path:
+        from jaxgrasp.mjcf import joint_mapping as model_mapping
+
+        return model_mapping(hand, q)
+    q = np.asarray(q, np.float64).reshape(hand.lower.shape)
+    out = {n: float(v) for n, v in hand.info.fixed_joints}
+    for f, names in enumerate(hand.info.joint_names):
+        for j, name in enumerate(names):
+            if name is not None:
+                out[name] = float(q[f, j])
+    for c in hand.info.couplings:
+        name = hand.info.joint_names[c.finger][c.joint]
+        if name is not None:
+            out[name] = float(c.offset + c.scale * q[c.finger, c.source])
+    return out

@@ -22,7 +22,7 @@ import numpy as np
 if TYPE_CHECKING:  # the physics needs mujoco (the physics extra): imported where it is used
     from jaxgrasp.physics import ValidationConfig, ValidationResult
 
-__all__ = ["GraspFileError", "load_grasp", "object_from_record", "RecordedShape",
+__all__ = ["GraspFileError", "load_grasp", "object_from_record",
            "validate_result", "main"]
 
 
@@ -80,6 +80,9 @@ def load_grasp(source: str | Path | dict):
     obj = data.get("object")
     if not isinstance(obj, dict):
         raise GraspFileError("missing or malformed field 'object' (expected an object)")
+    if isinstance(data.get("object_in_hand"), dict):  # a free wrist: the object as the hand saw it
+        obj = dict(obj, **{k: data["object_in_hand"][k] for k in ("position", "rotation")
+                           if k in data["object_in_hand"]})
     return hand, object_from_record(obj), q
 
 
@@ -87,6 +90,11 @@ def _hand_from_record(record):
     """A built-in hand by name, or a hand read from ``record["model_path"]``."""
     from jaxgrasp.hands import get_hand
 
+    if isinstance(record, dict) and record.get("spec"):  # what --hand said, as the CLI read it
+        try:
+            return get_hand(record["spec"], fingertips=record.get("fingertip_selection"))
+        except ValueError as e:
+            raise GraspFileError(f"hand {record['spec']}: {e}") from None
     if isinstance(record, dict) and (record.get("model_path") or record.get("model_file")):
         return _model_hand(record)
     name = record.get("name", "salisbury") if isinstance(record, dict) else record
@@ -136,17 +144,6 @@ def _joint_angles(data: dict, hand) -> np.ndarray:
     return q
 
 
-class RecordedShape:
-    """A primitive rebuilt from a result.json record: only :meth:`geometry` (what the hold
-    test reads); the surface for pictures is left empty."""
-
-    def __init__(self, geometry):
-        self._geometry = geometry
-
-    def geometry(self):
-        return self._geometry
-
-
 _PRIMITIVE_DIMS = {"sphere": ("radius",), "cylinder": ("radius", "height"),
                    "capsule": ("radius", "height"), "ellipsoid": ("radii",)}
 
@@ -155,13 +152,14 @@ def object_from_record(obj: dict):
     """Seam: the object of a result.json ``object`` record (inches, hand frame).
 
     ``box``: a :class:`~jaxgrasp.objects.Box`. ``sphere`` (radius), ``cylinder`` and
-    ``capsule`` (radius, height), ``ellipsoid`` (radii [3]): a :class:`RecordedShape`.
-    ``mesh``: ``jaxgrasp.meshes.Mesh.from_record(obj)`` where that exists.
+    ``capsule`` (radius, height), ``ellipsoid`` (radii [3]): that primitive
+    (:func:`jaxgrasp.object_kinds.make_object`). ``mesh``: the file again
+    (:func:`jaxgrasp.meshes.load_mesh` with the recorded ``scale``, ``source_unit`` and pose).
 
     Raises:
         GraspFileError: on a missing or malformed field or an unknown kind.
     """
-    from jaxgrasp.objects import Box, ObjectGeometry
+    from jaxgrasp.objects import Box
 
     kind = obj.get("type", "box")
     if obj.get("unit", "inch") not in ("inch", "in"):
@@ -179,25 +177,26 @@ def object_from_record(obj: dict):
         except ValueError as e:
             raise GraspFileError(f"invalid object: {e}") from None
     if kind in _PRIMITIVE_DIMS:
+        from jaxgrasp.object_kinds import make_object
+
         dims = {}
         for key in _PRIMITIVE_DIMS[kind]:
             if key not in obj:
                 raise GraspFileError(f"missing field 'object.{key}'")
             dims[key] = _array(obj[key], (3,) if key == "radii" else (), f"'object.{key}'")
-            if np.any(dims[key] <= 0):
-                raise GraspFileError(f"invalid object: {key} must be > 0")
-        return RecordedShape(ObjectGeometry(kind, pos, rot, dims, np.zeros((0, 3)), [],
-                                            f"{kind} (from result.json)"))
+        try:
+            return make_object(kind, **dims, position=pos, rotation=rot)
+        except ValueError as e:
+            raise GraspFileError(f"invalid object: {e}") from None
     if kind == "mesh":
+        from jaxgrasp.meshes import load_mesh
+
+        if "file" not in obj:
+            raise GraspFileError("missing field 'object.file'")
         try:
-            from jaxgrasp.meshes import Mesh
-        except ModuleNotFoundError:
-            raise GraspFileError("a mesh object needs jaxgrasp.meshes") from None
-        if not hasattr(Mesh, "from_record"):
-            raise GraspFileError("rebuilding a mesh object is not supported yet")
-        try:
-            return Mesh.from_record(obj)
-        except (KeyError, ValueError, OSError) as e:
+            return load_mesh(obj["file"], scale=float(obj.get("scale", 1.0)), position=pos,
+                             rotation=rot, unit=obj.get("source_unit", "m"))
+        except (ValueError, OSError, TypeError) as e:
             raise GraspFileError(f"invalid mesh object: {e}") from None
     raise GraspFileError(f"object type {kind!r} not supported (box, sphere, cylinder, "
                          "capsule, ellipsoid, mesh)")
