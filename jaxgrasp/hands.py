@@ -152,6 +152,8 @@ class HandInfo:
             arrays are in inches whatever the model's unit.
         excluded_links: flat link pairs ``(u, v)`` (``u = f J + j``, ``u < v``) that the
             self-collision rule skips (bodies the model never lets collide).
+        palm_exempt_links: flat links ``u = f J + j`` whose end the palm rule does not check
+            (their bodies the model never lets collide with the palm).
     """
 
     name: str = "custom"
@@ -163,6 +165,7 @@ class HandInfo:
     fixed_joints: tuple[tuple[str, float], ...] = ()
     model_unit: float = 1.0
     excluded_links: tuple[tuple[int, int], ...] = ()
+    palm_exempt_links: tuple[int, ...] = ()
 
 
 #: ``palm_planes`` of a palm that is the half-space ``z <= 0`` of the hand frame.

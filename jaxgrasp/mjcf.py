@@ -38,7 +38,9 @@
 * Self-collision: link pairs whose bodies MuJoCo never lets collide (the same body, parent
   and child, ``<contact><exclude>``) and pairs whose capsules already overlap in the open
   pose (every joint at 0 clipped into its range; the capsules over-approximate the geoms
-  there) are listed in ``info.excluded_links`` and not checked.
+  there) are listed in ``info.excluded_links`` and not checked; the ends of links whose
+  bodies never collide with the palm bodies (children of the root, excluded pairs) are in
+  ``info.palm_exempt_links``, not checked by the palm rule.
 * Palm: the collision geoms of the root and of the bodies rigidly attached to it (no joint
   between): a box gives its 6 faces, a capsule, cylinder, sphere or ellipsoid its oriented
   bounding box, a mesh its convex hull (coplanar facets merged; more than 16 planes: its
@@ -55,6 +57,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import re
 import warnings
@@ -480,9 +483,10 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
     couplings = tuple(Coupling(f, ka + pad[f], kb + pad[f], s, o)
                       for f, ka, kb, s, o in couplings)
     excluded = _excluded_links(m, link_bodies, pad, j_max)
+    palm_bodies = _rigid_part(m, root_id, kids)
+    exempt = _palm_exempt(m, link_bodies, pad, j_max, palm_bodies)
 
     # palm: root and bodies rigidly attached to it
-    palm_bodies = _rigid_part(m, root_id, kids)
     solids = []
     for g in _collision_geoms(m, palm_bodies):
         for s in _palm_solids(m, d, g):
@@ -512,7 +516,8 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
         couplings=couplings,
         fixed_joints=tuple(fixed),
         model_unit=1.0,
-        excluded_links=excluded)
+        excluded_links=excluded,
+        palm_exempt_links=exempt)
     hand = hand_from_fingers(fingers, palm_planes=palm, roles=roles)._replace(info=info)
     overlap = _open_pose_overlaps(hand)
     if overlap:
@@ -580,6 +585,26 @@ def _excluded_links(m, link_bodies, pad, j_max):
     return tuple(sorted(out))
 
 
+@functools.lru_cache(maxsize=8)
+def _model(path: str) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_path(path)
+
+
+def _palm_exempt(m, link_bodies, pad, j_max, palm_bodies):
+    """Flat links ``u = f J + j`` whose body MuJoCo never lets collide with a palm body."""
+    pairs = {(int(s >> 16), int(s & 0xFFFF)) for s in m.exclude_signature}
+    pairs |= {(b, a) for a, b in pairs}
+    parent = not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT
+    out = []
+    for f, bodies in enumerate(link_bodies):
+        for k, b in enumerate(bodies):
+            never = all((b, p) in pairs or (parent and m.body_parentid[b] == p)
+                        for p in palm_bodies)
+            if never:
+                out.append(f * j_max + pad[f] + k)
+    return tuple(out)
+
+
 def joint_angles(hand: Hand, q) -> jax.Array:
     """``[F, J]`` the angles the model's joints take for genome ``q [F, J]`` (couplings
     applied), rad."""
@@ -597,7 +622,7 @@ def joint_mapping(hand: Hand, q) -> dict[str, float]:
         for j, n in enumerate(names):
             if n is not None:
                 out[n] = float(angles[f, j])
-    model = mujoco.MjModel.from_xml_path(hand.info.model_path) if hand.info.model_path else None
+    model = _model(hand.info.model_path) if hand.info.model_path else None
     for n, v in hand.info.fixed_joints:
         if model is not None:
             jid = mujoco.mj_name2id(model, _OBJ.mjOBJ_JOINT, n)

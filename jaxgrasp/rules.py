@@ -278,15 +278,23 @@ def rule_palm(ctx: GraspContext) -> jax.Array:
     ``params.palm_clearance`` outside every palm solid and every fingertip sphere lies
     outside it (clearance ``>= fingertip_radius``).  The clearance of a point is the largest
     signed distance to the solid's face planes (exact for the Salisbury half-space; for a
-    polytope a lower bound of the distance near its edges).  Satisfied for a hand without a
-    palm.
+    polytope a lower bound of the distance near its edges).  The ends of the links in
+    ``info.palm_exempt_links`` (bodies the hand's model never lets touch the palm) are not
+    checked.  Satisfied for a hand without a palm.
     """
     planes = ctx.hand.palm_planes
     _, ends = _segments(ctx)
+    exempt = ctx.hand.info.palm_exempt_links
     links_ok = jnp.asarray(True)
-    for e in ends:
+    for j, e in enumerate(ends):
+        skip = None
+        if exempt:  # links whose bodies never touch the palm in the hand's model
+            skip = np.array([f * len(ends) + j in exempt for f in range(ctx.hand.num_fingers)])
+            if skip.all():
+                continue
         for c in _palm_clearance(planes, e):
-            links_ok = links_ok & jnp.all(c >= ctx.params.palm_clearance)
+            ok = c >= ctx.params.palm_clearance
+            links_ok = links_ok & jnp.all(ok if skip is None else (ok | skip))
     tips_ok = jnp.asarray(True)
     for c in _palm_clearance(planes, _tips(ctx)):
         tips_ok = tips_ok & jnp.all(c >= ctx.hand.fingertip_radius)

@@ -399,3 +399,27 @@ def test_tiny_search_runs():
     assert np.all(np.isfinite(np.asarray(result.best_genome)))
     value, _ = problem.fitness(jnp.asarray(result.best_genome))
     assert np.isfinite(float(value))
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro"])
+def test_rules_for_many_fingers(name):
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+
+    hand, _ = load(name)
+    f, j = hand.lower.shape
+    seg, tip_seg, tip_tip = rules.collision_pairs(f, j, rules.static_link_lengths(hand),
+                                                  frozenset(hand.info.excluded_links))
+    assert len(tip_tip) == f * (f - 1) // 2 and seg and tip_seg
+    assert not set(seg) & set(hand.info.excluded_links)
+    box = jaxgrasp.Box(size=(0.5, 0.5, 0.5), position=(0.0, 0.0, -30.0))
+    params = default_params(hand)
+    open_q = jnp.clip(jnp.zeros(hand.lower.shape), hand.lower, hand.upper)
+    ctx = fit.make_context(hand, open_q, box, params)
+    assert bool(rules.rule_link_collision(ctx)) and bool(rules.rule_fingertip_separation(ctx))
+    assert bool(rules.rule_palm(ctx))
+    # some random poses collide (a 4- or 5-finger hand's fingers cross), not all
+    qs = jnp.asarray(_random_q(hand, 16, seed=6), jnp.float32)
+    ok = jax.jit(jax.vmap(lambda q: rules.rule_link_collision(
+        fit.make_context(hand, q, box, params))))(qs)
+    assert 0 < int(np.sum(ok)) < len(qs)
