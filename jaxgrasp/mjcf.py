@@ -372,6 +372,9 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
     if fingertips is None:
         distal = [b for b in range(1, m.nbody) if _hinges(m, b)
                   and not any(_hinges(m, c) for c in _descendants(kids, b))]
+        if root is not None:  # only the fingers below the named root
+            rid = mujoco.mj_name2id(m, _OBJ.mjOBJ_BODY, root)
+            distal = [b for b in distal if rid in _ancestors(m, b)[:-1]]
         tips = [(b, None, None) for b in distal]
         tip_names = [_name(m, _OBJ.mjOBJ_BODY, b) for b in distal]
     else:

@@ -423,3 +423,18 @@ def test_rules_for_many_fingers(name):
     ok = jax.jit(jax.vmap(lambda q: rules.rule_link_collision(
         fit.make_context(hand, q, box, params))))(qs)
     assert 0 < int(np.sum(ok)) < len(qs)
+
+
+def test_root_override():
+    path = _coupled_path(_tmp())
+    with pytest.warns(UserWarning, match="wrist"):
+        hand = mjcf.from_mjcf(path, root="arm")  # the wrist is on the root body: held
+    default, _ = load("coupled")
+    assert hand.info.root_body == "arm" and hand.info.joint_names == default.info.joint_names
+    # the same fingers, in the arm's frame: the same distances between fingertips
+    q = jnp.asarray(_random_q(default, 1, seed=7)[0], jnp.float32)
+    tips, tips0 = forward_kinematics(hand, q).fingertips, forward_kinematics(default, q).fingertips
+    np.testing.assert_allclose(np.linalg.norm(tips[0] - tips[1]),
+                               np.linalg.norm(tips0[0] - tips0[1]), rtol=1e-5)
+    with pytest.raises(ValueError, match="at least two fingertips"):
+        mjcf.from_mjcf(path, root="f1_prox")
