@@ -12,11 +12,20 @@ tables (both jit/vmap friendly, fixed shapes):
   clipped to the triangle (the signed-area decomposition of disc ∩ polygon over the edges),
   and the distance to the surface, the closest point and the nearest triangle's normal are
   exact too;
-* a **signed-distance grid** (float32, trilinear) over the bounding box grown by
-  ``max_radius + 1`` in, built from the exact point-to-triangle distance with the sign of the
-  generalised winding number (inside where it is at least 1/2, so open meshes work).  It
-  gives the sign of the signed distance, distances farther than ``max_radius`` from the
-  surface, and the link-segment distances (:meth:`Mesh.segment_signed_distance_c`).
+* a **signed-distance grid** (float32, trilinear, spacing ``grid_step``) over the table's
+  region: distances from the cell lists (exact at the grid points within ``max_radius`` of
+  the surface, saturated at ``max_radius`` beyond), signs from the generalised winding
+  number of all triangles
+  (inside where it is at least 1/2, so open and multi-piece meshes work).  It gives the
+  sign of the signed distance, the (saturated) value farther than ``max_radius`` from the
+  surface, and
+  the link-segment distances (:meth:`Mesh.segment_signed_distance_c`: two rounds of
+  samples along the segment), whose error is the grid's interpolation error
+  (``tests/test_meshes.py`` states and checks its bound).
+
+A cell that would list more than ``max_listed`` triangles keeps the nearest and warns: its
+areas may then be short.  The cost of a query grows with ``K`` (the largest list), which is
+set by the densest part of the mesh.
 
 Contact planes on a mesh: the triangles closer than the reach are grouped by normal with a
 fixed greedy pass, nearest triangle first: a triangle whose normal is within
@@ -56,12 +65,11 @@ PLANE_ANGLE_DEG = 30.0
 #: Mesh file types :func:`load_mesh` reads.
 EXTENSIONS = (".obj", ".stl", ".ply")
 _FAR = 1.0e6                     # the padding triangle lies this far away (in)
-_SEG_SAMPLES = 9                 # segment distance: uniform samples, then golden section
-_SEG_GOLDEN = 10
+_SEG_SAMPLES = 9                 # segment distance: two rounds of this many samples
 
 
 class MeshQuery(NamedTuple):
-    """:meth:`Mesh.sphere_query` of ``F`` virtual spheres (hand frame, in).
+    """:meth:`Mesh.sphere_query` of ``F`` virtual spheres (the load pose's frame, in).
 
     Attributes:
         p: ``[F, 3]`` sphere centres.
@@ -281,25 +289,49 @@ class Mesh:
 
     Fields (pytree leaves): ``tris [T + 1, 15]`` triangle data (:func:`triangle_frames`; the
     last one a far-away padding triangle), ``sharp [T + 1, 3]`` whether each triangle edge
-    is a sharp edge, ``cells [C, K]`` the triangles listed per cell, ``sdf [Gx, Gy, Gz]`` the
-    signed-distance grid, ``position [3]`` the volume centroid, ``scale []`` the largest
-    centroid-vertex distance.  ``info`` holds the static rest (grid origins and spacings,
+    is a sharp edge, ``cells [C, K]`` the triangles listed per cell, ``sdf [Gx, Gy, Gz, 8]``
+    the signed-distance grid (each grid cell's 8 corner values, x-major), ``position [3]``
+    the volume centroid, ``scale []`` the largest centroid-vertex distance.  ``info`` holds
+    the static rest (grid origins and spacings,
     ``max_radius``, the drawing and the pieces).
     """
 
     kind = "mesh"
 
-    def __init__(self, tris, sharp, cells, sdf, position, scale, info):
+    def __init__(self, tris, sharp, cells, sdf, position, scale, info, moved=None):
         self.tris, self.sharp, self.cells, self.sdf = tris, sharp, cells, sdf
         self.position, self.scale, self.info = position, scale, info
+        # (rotation [3, 3], translation [3]) from the load pose to the current one
+        self.moved = (jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32)) \
+            if moved is None else moved
 
     def tree_flatten(self):
-        return (self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale), \
-            self.info
+        return (self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale,
+                self.moved), self.info
+
+    def posed(self, position, rotation) -> Mesh:
+        """This mesh with its file origin at ``position [3]`` (in) and hand-from-file
+        ``rotation [3, 3]`` (traces: the tables stay in the load pose and queries are moved
+        into it)."""
+        i = self.info
+        rot = jnp.asarray(rotation, jnp.float32) @ jnp.asarray(i.pose_rotation, jnp.float32).T
+        t = jnp.asarray(position, jnp.float32) - rot @ jnp.asarray(i.pose_position, jnp.float32)
+        return Mesh(self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale,
+                    self.info, (rot, t))
+
+    def _in(self, p):
+        """Hand-frame points ``[..., 3]`` in the load pose's frame."""
+        rot, t = self.moved
+        return (p - t) @ rot
+
+    def _out(self, p, translate=True):
+        rot, t = self.moved
+        return p @ rot.T + (t if translate else 0.0)
 
     @classmethod
     def tree_unflatten(cls, info, children):
-        return cls(*children, info)
+        *rest, moved = children
+        return cls(*rest, info, moved)
 
     def __repr__(self) -> str:
         return f"Mesh({self.info.label}, {self.tris.shape[0] - 1} triangles, K={self.k})"
@@ -313,7 +345,7 @@ class Mesh:
     @property
     def center(self) -> jax.Array:
         """``[3]`` the volume centroid (the torque reference of the metrics), in."""
-        return self.position
+        return self._out(self.position)
 
     def torque_scale(self) -> jax.Array:
         """``[]`` the largest centroid-vertex distance, in (float32)."""
@@ -322,9 +354,11 @@ class Mesh:
     def geometry(self) -> ObjectGeometry:
         """:class:`~jaxgrasp.objects.ObjectGeometry`: triangles, pieces, volume, source."""
         i = self.info
-        return ObjectGeometry("mesh", i.pose_position, i.pose_rotation, dict(i.dims),
-                              i.vertices, i.faces.tolist(), i.label, tuple(i.pieces),
-                              i.volume, dict(i.source))
+        rot, t = (np.asarray(v, np.float64) for v in self.moved)
+        move = lambda v: np.asarray(v) @ rot.T + t
+        return ObjectGeometry("mesh", rot @ i.pose_position + t, rot @ i.pose_rotation,
+                              dict(i.dims), move(i.vertices), i.faces.tolist(), i.label,
+                              tuple(move(p) for p in i.pieces), i.volume, dict(i.source))
 
     # -- the tables
     def _gather(self, p):
@@ -338,23 +372,23 @@ class Mesh:
         return self.tris[tri_idx], sharp
 
     def grid_sdf(self, p):
-        """Trilinear signed-distance grid value ``[...]`` at points ``[..., 3]`` (outside the
-        grid: the value at the nearest grid point plus the distance to it), in."""
+        """Trilinear signed-distance grid value ``[...]`` at points ``[..., 3]`` of the load
+        pose's frame (outside the grid: the value at the nearest grid point plus the
+        distance to it), in.  ``sdf`` stores each grid cell's eight corner values together:
+        one gather per point."""
         i = self.info
-        dims = np.asarray(self.sdf.shape)
+        cells = np.asarray(self.sdf.shape[:3])
         g = (p - jnp.asarray(i.grid_origin, p.dtype)) / i.grid_step
-        gc = jnp.clip(g, 0.0, dims - 1.0)
+        gc = jnp.clip(g, 0.0, cells.astype(float))
         outside = jnp.linalg.norm((g - gc) * i.grid_step, axis=-1)
-        i0 = jnp.clip(jnp.floor(gc).astype(jnp.int32), 0, dims - 2)
+        i0 = jnp.clip(jnp.floor(gc).astype(jnp.int32), 0, cells - 1)
         f = gc - i0
-        val = 0.0
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    w = ((f[..., 0] if dx else 1 - f[..., 0]) * (f[..., 1] if dy else 1 - f[..., 1])
-                         * (f[..., 2] if dz else 1 - f[..., 2]))
-                    val = val + w * self.sdf[i0[..., 0] + dx, i0[..., 1] + dy, i0[..., 2] + dz]
-        return val + outside
+        corner = self.sdf[i0[..., 0], i0[..., 1], i0[..., 2]]          # [..., 8]
+        fx, fy, fz = f[..., 0:1], f[..., 1:2], f[..., 2:3]
+        c = corner[..., 0::2] * (1 - fz) + corner[..., 1::2] * fz       # (x, y) pairs
+        c = c[..., 0::2] * (1 - fy) + c[..., 1::2] * fy
+        c = c[..., 0] * (1 - fx[..., 0]) + c[..., 1] * fx[..., 0]
+        return c + outside
 
     def _near(self, p):
         """Per point: listed triangles, squared distances ``[..., K]``, plane distances, and
@@ -380,11 +414,12 @@ class Mesh:
     # -- point queries
     def signed_distance(self, points):
         """Signed distance ``[...]`` (in): exact magnitude within ``max_radius`` of the
-        surface (sign from the grid), the grid value beyond."""
+        surface (sign from the grid), beyond it the grid's value, which saturates at
+        ``+-max_radius`` (plus the distance to the grid outside it)."""
         return _compiled(self, "_sdf_impl", points)
 
     def _sdf_impl(self, points):
-        return self._near(points)[-1]
+        return self._near(self._in(points))[-1]
 
     def closest_point(self, points):
         """Closest surface point ``[..., 3]`` (exact within ``max_radius``; beyond, one step
@@ -392,9 +427,10 @@ class Mesh:
         return _compiled(self, "_closest_impl", points)
 
     def _closest_impl(self, points):
+        points = self._in(points)
         _, _, _, _, _, _, closest, near, sdf = self._near(points)
         step = points - sdf[..., None] * self._grad(points)
-        return jnp.where(near[..., None], closest, step)
+        return self._out(jnp.where(near[..., None], closest, step))
 
     def _grad(self, p, h=None):
         h = self.info.grid_step * 0.5 if h is None else h
@@ -409,6 +445,7 @@ class Mesh:
         return _compiled(self, "_normal_impl", points)
 
     def _normal_impl(self, points):
+        points = self._in(points)
         _, _, _, _, _, tk, closest, near, sdf = self._near(points)
         diff = points - closest
         dist2 = jnp.sum(diff * diff, -1, keepdims=True)
@@ -417,7 +454,7 @@ class Mesh:
                           -n_tri, n_tri)
         out = (sdf[..., None] > 0) & (dist2 > 1e-12)
         n = jnp.where(out, diff / jnp.sqrt(jnp.where(dist2 > 0, dist2, 1.0)), n_tri)
-        return jnp.where(near[..., None], n, self._grad(points))
+        return self._out(jnp.where(near[..., None], n, self._grad(points)), translate=False)
 
     def sphere_area(self, centers, radius):
         """Exact surface area (in^2) inside spheres at ``centers [..., 3]`` of ``radius``
@@ -425,6 +462,7 @@ class Mesh:
         return _compiled(self, "_area_impl", centers, radius)
 
     def _area_impl(self, centers, radius):
+        centers = self._in(centers)
         t, _ = self._gather(centers)
         r = jnp.broadcast_to(jnp.asarray(radius, centers.dtype), centers.shape[:-1])
         return self._area_from(t, centers, r)
@@ -441,6 +479,7 @@ class Mesh:
         return _compiled(self, "_planes_impl", centers, radius, depth)
 
     def _planes_impl(self, centers, radius, depth):
+        centers = self._in(centers)
         t, _ = self._gather(centers)
         d, px, py = _local(centers[..., None, :], t)
         ip2, _, _ = _inplane(px, py, t)
@@ -468,7 +507,7 @@ class Mesh:
         return _compiled(self, "_margin_impl", tips)
 
     def _margin_impl(self, tips):
-        p = jnp.asarray(tips, jnp.float32)
+        p = self._in(jnp.asarray(tips, jnp.float32))
         t, sharp, _, _, _, _, closest, _, _ = self._near(p)
         o, e1, e2 = t[..., 0:3], t[..., 3:6], t[..., 6:9]
         v = (o, o + t[..., 12:13] * e1, o + t[..., 13:14] * e1 + t[..., 14:15] * e2)
@@ -488,8 +527,8 @@ class Mesh:
     def sphere_query(self, centres, directions, radius) -> MeshQuery:
         """:class:`MeshQuery` of spheres at ``centres`` (3-tuple of ``[F]``) with distal
         ``directions`` and ``radius`` (``[]`` or ``[F]``, at most ``max_radius``)."""
-        p = jnp.stack(jnp.broadcast_arrays(*centres), -1)
-        u = jnp.stack(jnp.broadcast_arrays(*directions), -1)
+        p = self._in(jnp.stack(jnp.broadcast_arrays(*centres), -1))
+        u = jnp.stack(jnp.broadcast_arrays(*directions), -1) @ self.moved[0]
         r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
         t, _, d2, d, _, _, _, _, sdf = self._near(p)
         return MeshQuery(p, u, r, d2, d, t, sdf)
@@ -522,10 +561,9 @@ class Mesh:
         return un * un, jnp.maximum(jnp.sum(q.u * q.u, -1) - un * un, 0.0)
 
     def segment_signed_distance_c(self, a, b, end_trim=None):
-        """Smallest signed distance (in) along segments ``a -> b`` (component form): the
-        grid's smallest value is located (the best of :data:`_SEG_SAMPLES` uniform samples,
-        refined by golden-section search within one sample spacing of it) and the signed
-        distance there is taken from the listed triangles (exact within ``max_radius``)."""
+        """Smallest grid signed distance (in) along segments ``a -> b`` (component form):
+        :data:`_SEG_SAMPLES` uniform samples, then as many again within one spacing of the
+        best (parameter resolution 1/32 of the segment; the grid's own error applies)."""
         a = jnp.stack(jnp.broadcast_arrays(*a), -1)
         b = jnp.stack(jnp.broadcast_arrays(*b), -1)
         if end_trim is not None:
@@ -533,26 +571,16 @@ class Mesh:
             keep = jnp.maximum(1.0 - jnp.asarray(end_trim)[..., None]
                                / jnp.maximum(length, 1e-9), 0.0)
             b = a + keep * (b - a)
-        f = lambda t: self.grid_sdf(a + t[..., None] * (b - a))
+        a, b = self._in(a), self._in(b)
+        d = b - a
+        at = lambda t: self.grid_sdf(a[..., None, :] + t[..., None] * d[..., None, :])
         ts = jnp.linspace(0.0, 1.0, _SEG_SAMPLES, dtype=a.dtype)
-        vals = self.grid_sdf(a[..., None, :] + ts[:, None] * (b - a)[..., None, :])
-        best = jnp.argmin(vals, -1)
+        coarse = at(jnp.broadcast_to(ts, a.shape[:-1] + ts.shape))
         h = 1.0 / (_SEG_SAMPLES - 1)
-        lo = jnp.clip(best * h - h, 0.0, 1.0)
-        hi = jnp.clip(best * h + h, 0.0, 1.0)
-        g = (math.sqrt(5.0) - 1.0) / 2.0
-        x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-        f1, f2 = f(x1), f(x2)
-        for _ in range(_SEG_GOLDEN):
-            left = f1 < f2
-            lo, hi = jnp.where(left, lo, x1), jnp.where(left, x2, hi)
-            new = jnp.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
-            fn = f(new)
-            x1, x2 = jnp.where(left, new, x2), jnp.where(left, x1, new)
-            f1, f2 = jnp.where(left, fn, f2), jnp.where(left, f1, fn)
-        t_gold = jnp.where(f1 < f2, x1, x2)
-        t_best = jnp.where(jnp.min(vals, -1) < jnp.minimum(f1, f2), best * h, t_gold)
-        return self._near(a + t_best[..., None] * (b - a))[-1]
+        best = jnp.argmin(coarse, -1).astype(a.dtype) * h
+        fine = at(jnp.clip(best[..., None] + jnp.linspace(-h, h, _SEG_SAMPLES, dtype=a.dtype),
+                           0.0, 1.0))
+        return jnp.minimum(jnp.min(coarse, -1), jnp.min(fine, -1))
 
     def segment_gap2_c(self, a, b, end_trim=None):
         """Squared outside distance (in^2) of segments (:meth:`segment_signed_distance_c`)."""
@@ -706,11 +734,15 @@ def _build(vertices, faces, tri, pieces, label, path, scale, unit, position, rot
     cells = jnp.asarray(cells)
     info = dict(cell_origin=tuple(float(v) for v in c_origin), cell_size=float(cell_size),
                 cell_dims=tuple(int(v) for v in c_dims))
-    dist = np.asarray(_table_distance(jnp.asarray(tris), cells, pts, **info))
+    dist = np.minimum(np.asarray(_table_distance(jnp.asarray(tris), cells, pts, **info)),
+                      max_radius)
     in_box = np.all((np.asarray(pts) >= lo - 1e-6) & (np.asarray(pts) <= hi + 1e-6), axis=1)
     wind = np.zeros(len(in_box))
     wind[in_box] = np.asarray(winding_number(pts[in_box], tri_j))
     sdf = np.where(np.abs(wind) >= 0.5, -dist, dist).reshape(tuple(g_dims)).astype(np.float32)
+    sdf = np.stack([sdf[dx:sdf.shape[0] - 1 + dx, dy:sdf.shape[1] - 1 + dy,
+                        dz:sdf.shape[2] - 1 + dz]
+                    for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], axis=-1)
 
     info = _MeshInfo(**info,
         grid_origin=tuple(float(v) for v in g_origin),

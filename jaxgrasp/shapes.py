@@ -475,6 +475,16 @@ class _Primitive:
         verts = local_verts @ rot.T + pos
         return ObjectGeometry(self.kind, pos, rot, dims, verts, faces, label, volume=volume)
 
+    def posed(self, position, rotation):
+        """This shape at ``position [3]`` (in) and hand-from-object ``rotation [3, 3]``
+        (unchecked, so it traces)."""
+        obj = object.__new__(type(self))
+        for f in self._fields:
+            setattr(obj, f, getattr(self, f))
+        obj.position = jnp.asarray(position, self.position.dtype)
+        obj.rotation = jnp.asarray(rotation, self.rotation.dtype)
+        return obj
+
     # -- pytree
     def tree_flatten(self):
         return tuple(getattr(self, f) for f in self._fields), None
@@ -779,8 +789,8 @@ class Ellipsoid(_Primitive):
         position: ``[3]`` centre in the hand frame, in.
         rotation: ``[3, 3]`` hand-from-object rotation (default identity).
 
-    The closest point (:func:`ellipsoid_closest`) is float32-exact: its measured distance
-    error is a few 1e-6 in for radii of inches.  The sphere area is a quadrature
+    The closest point (:func:`ellipsoid_closest`) reaches float32 resolution (the tests
+    bound the distance error by 5e-5 in).  The sphere area is a quadrature
     (:data:`ELLIPSOID_DIRECTIONS` x :data:`ELLIPSOID_NODES` nodes) over the part of the surface
     inside the sphere, assumed star-shaped around the contact (true while the sphere radius
     is below the smallest radius of curvature).

@@ -185,6 +185,10 @@ def test_jit_vmap_equal_plain_and_geometry(kind):
                                atol=1e-4)
     leaves, tree = jax.tree.flatten(obj)
     assert type(jax.tree.unflatten(tree, leaves)) is type(obj)
+    if hasattr(obj, "posed"):  # the wrist's re-posing: the same shape elsewhere
+        moved = jax.jit(lambda o: o.posed(o.position + 1.0, o.rotation))(obj)
+        np.testing.assert_allclose(moved.signed_distance(x + 1.0), obj.signed_distance(x),
+                                   atol=1e-5)
     assert type(obj).__name__ in repr(obj)
 
 
