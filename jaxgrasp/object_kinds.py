@@ -65,6 +65,10 @@ def make_object(kind: str, **dims):
         return Ellipsoid(dims["radii"], **pose)
     from jaxgrasp.meshes import load_mesh
 
+    try:
+        import trimesh  # noqa: F401
+    except ModuleNotFoundError:
+        raise ValueError("mesh objects need trimesh: pip install 'jaxgrasp[mesh]'") from None
     return load_mesh(dims["mesh"], scale=dims.get("scale", 1.0), unit=dims.get("unit", "m"),
                      **pose)
 
