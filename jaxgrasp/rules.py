@@ -206,6 +206,8 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand),
                                             frozenset(hand.info.excluded_links))
     t = _tips(ctx)
+    if len(seg) + len(tip_seg) + len(tip_tip) > _UNROLLED_PAIRS:
+        return _link_collision_gathered(hand, starts, ends, t, j, seg, tip_seg, tip_tip)
     shared = jnp.ndim(hand.link_radius) == 0 and jnp.ndim(hand.fingertip_radius) == 0
     rl, rt = hand.link_radius, hand.fingertip_radius
     # one elementwise evaluation per checked pair (slices of the [F] components): no
@@ -228,6 +230,57 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
         need = 2.0 * rt if shared else _tip_radius(hand, a) + _tip_radius(hand, b)
         ok = ok & (dot_c(diff, diff) >= jnp.square(need))
     return ok
+
+
+#: Above this many checked pairs :func:`rule_link_collision` gathers the pairs into arrays
+#: (one vectorised distance computation) instead of one elementwise computation per pair: the
+#: per-pair form is the faster program for a few dozen pairs, but its compile time grows with
+#: their number (hundreds for a five-finger hand).
+_UNROLLED_PAIRS = 64
+
+
+def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip):
+    """:func:`rule_link_collision` for many pairs: every pair's operands gathered into
+    ``[P]`` arrays (static indices), one vectorised distance per kind of pair."""
+    rl = np.broadcast_to(np.asarray(static_value(hand.link_radius)
+                                    if static_value(hand.link_radius) is not None
+                                    else hand.link_radius), hand.lower.shape)
+    rt = np.broadcast_to(np.asarray(static_value(hand.fingertip_radius)
+                                    if static_value(hand.fingertip_radius) is not None
+                                    else hand.fingertip_radius), hand.lower.shape[:1])
+    # [J * F] per component, index u = jj * F + f (finger-major pairs from collision_pairs
+    # use u = f * J + jj)
+    f_count = hand.num_fingers
+    flat = lambda per_joint: tuple(jnp.concatenate([jnp.broadcast_to(p[c], _batch(p[c], f_count))
+                                                    for p in per_joint], axis=-1)
+                                   for c in range(3))
+    s_all, e_all = flat(starts), flat(ends)
+    tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
+    col = lambda u: (u % j) * f_count + u // j
+    take = lambda v, idx: tuple(x[..., idx] for x in v)
+    ok = jnp.asarray(True)
+    if seg:
+        a = np.array([col(u) for u, _ in seg])
+        b = np.array([col(v) for _, v in seg])
+        d2 = segment_distance2_c(take(s_all, a), take(e_all, a), take(s_all, b), take(e_all, b))
+        need = np.array([rl[u // j, u % j] + rl[v // j, v % j] for u, v in seg])
+        ok = ok & jnp.all(d2 >= need * need)
+    if tip_seg:
+        fa = np.array([fu for fu, _ in tip_seg])
+        b = np.array([col(v) for _, v in tip_seg])
+        d2 = point_segment_distance2_c(take(tip, fa), take(s_all, b), take(e_all, b))
+        need = np.array([rt[fu] + rl[v // j, v % j] for fu, v in tip_seg])
+        ok = ok & jnp.all(d2 >= need * need)
+    if tip_tip:
+        fa, fb = np.array([a for a, _ in tip_tip]), np.array([b for _, b in tip_tip])
+        diff = tuple(x - y for x, y in zip(take(tip, fa), take(tip, fb)))
+        need = np.array([rt[a] + rt[b] for a, b in tip_tip])
+        ok = ok & jnp.all(dot_c(diff, diff) >= need * need)
+    return ok
+
+
+def _batch(x, f_count):
+    return tuple(np.shape(x)[:-1]) + (f_count,)
 
 
 def rule_fingertip_penetration(ctx: GraspContext) -> jax.Array:
