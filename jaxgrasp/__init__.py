@@ -30,17 +30,20 @@ from jaxgrasp.metrics import (
     grasp_matrix,
     min_singular_value,
 )
+from jaxgrasp.object_kinds import describe_object, make_object
 from jaxgrasp.objectives import OBJECTIVES, objective_weights
 from jaxgrasp.objects import Box
 from jaxgrasp.problem import GraspProblem
 from jaxgrasp.search import (
     GraspSearch,
     best_restart,
+    candidate_grasps,
     physics_pick,
     restart_keys,
     restart_state,
     run_restarts,
 )
+from jaxgrasp.shapes import Capsule, Cylinder, Ellipsoid, Sphere
 
 # name -> (module, extra that provides its optional package, or None)
 _LAZY = {
@@ -48,6 +51,8 @@ _LAZY = {
     "ValidationResult": ("jaxgrasp.physics", "physics"),
     "validate_grasp": ("jaxgrasp.physics", "physics"),
     "validate_many": ("jaxgrasp.physics", "physics"),
+    "from_mjcf": ("jaxgrasp.mjcf", "physics"),
+    "load_mesh": ("jaxgrasp.meshes", "mesh"),
     "plot_convergence": ("jaxgrasp.viz", None),
     "plot_grasp": ("jaxgrasp.viz", None),
 }
@@ -68,6 +73,7 @@ __all__ = [
     "best_restart",
     "restart_state",
     "physics_pick",
+    "candidate_grasps",
     # the engine
     "GeneticSearch",
     "SearchConfig",
@@ -83,6 +89,12 @@ __all__ = [
     "salisbury_hand",
     "get_hand",
     "Box",
+    "Sphere",
+    "Cylinder",
+    "Capsule",
+    "Ellipsoid",
+    "make_object",
+    "describe_object",
     "Kinematics",
     "forward_kinematics",
     # grasp-quality metrics

@@ -18,17 +18,19 @@ EXPORTS = {
     "GraspContext", "TERMS", "RULES",
     # restarts
     "restart_keys", "run_restarts", "best_restart", "restart_state", "physics_pick",
+    "candidate_grasps",
     # the engine
     "GeneticSearch", "SearchConfig", "EvolutionState", "History", "RunResult", "run_batch",
     "save_state", "load_state",
     # hands, objects, kinematics
-    "Hand", "make_hand", "salisbury_hand", "get_hand", "Box", "Kinematics",
-    "forward_kinematics",
+    "Hand", "make_hand", "salisbury_hand", "get_hand", "Box", "Sphere", "Cylinder", "Capsule",
+    "Ellipsoid", "make_object", "describe_object", "Kinematics", "forward_kinematics",
     # metrics
     "ContactModel", "contacts_from_box", "epsilon_quality", "force_closure", "grasp_matrix",
     "grasp_isotropy_term", "min_singular_value",
     # physics (the physics extra) and pictures, imported on first use
-    "ValidationConfig", "ValidationResult", "validate_grasp", "validate_many",
+    "ValidationConfig", "ValidationResult", "validate_grasp", "validate_many", "from_mjcf",
+    "load_mesh",
     "plot_convergence", "plot_grasp",
 }
 
