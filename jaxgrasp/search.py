@@ -172,7 +172,12 @@ def physics_pick(hand, obj, search: GeneticSearch, state,
 
     k = int(state.best_fitness.shape[0])
     genomes = [search.genome(restart_state(state, i).best_genome) for i in range(k)]
-    results = validate_many([(hand, obj, q) for q in genomes], processes=processes)
+    problem = getattr(search, "problem", None)
+    jobs = []
+    for g in genomes:  # each grasp as its hand sees the object (a free wrist moves it)
+        q, seen = problem.pose(g, obj) if problem is not None else (g, obj)
+        jobs.append((hand, seen, q))
+    results = validate_many(jobs, processes=processes)
     held = [bool(r.success) for r in results]
     return pick_held(search, state.best_fitness, state.best_feasible, held), held
 
