@@ -705,7 +705,9 @@ def _object_record(geometry, scale: float) -> dict[str, Any]:
     rot = _np(geometry.rotation).reshape(3, 3)
     return {
         "kind": geometry.kind,
-        "dims": {k: _np(v) * scale for k, v in dict(geometry.dims).items()},
+        # a primitive's lengths (a mesh is its pieces: its dims are not lengths)
+        "dims": ({} if geometry.kind == "mesh" else
+                 {k: _np(v) * scale for k, v in dict(geometry.dims).items()}),
         "position": pos * scale, "rotation": rot,
         "pieces": [((_np(p).reshape(-1, 3) - pos) @ rot) * scale for p in geometry.pieces],
         "volume": None if geometry.volume is None else float(geometry.volume) * scale**3,
