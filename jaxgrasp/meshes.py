@@ -319,6 +319,14 @@ class Mesh:
         return Mesh(self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale,
                     self.info, (rot, t))
 
+    def pose(self):
+        """``(origin [3], rotation [3, 3])``: where the file's origin is (in) and the
+        hand-from-file rotation, now (traceable)."""
+        rot, t = self.moved
+        i = self.info
+        return (rot @ jnp.asarray(i.pose_position, jnp.float32) + t,
+                rot @ jnp.asarray(i.pose_rotation, jnp.float32))
+
     def _in(self, p):
         """Hand-frame points ``[..., 3]`` in the load pose's frame."""
         rot, t = self.moved

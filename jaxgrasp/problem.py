@@ -316,7 +316,7 @@ class GraspProblem:
         }
         if self.wrist == "free":
             w = np.asarray(q["wrist"], float)
-            seen = self.pose(q, obj)[1]
+            seen = self.pose(q, obj)[1].geometry()  # its pose in the hand frame
             out["wrist"] = {"position": w[:3].tolist(), "rotvec": w[3:].tolist(),
                             "rotation": np.asarray(wrist_mod.rotvec_matrix(q["wrist"][3:]),
                                                    float).tolist()}

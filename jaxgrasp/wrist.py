@@ -82,13 +82,15 @@ def posed(obj, position, rotation):
 
 def object_in_hand(obj, wrist: jax.Array):
     """The object seen from a hand at pose ``wrist [6]`` ``(t, r)``: position
-    ``R^T (p - t)`` and rotation ``R^T R_obj`` (jit/vmap-able)."""
+    ``R^T (p - t)`` and rotation ``R^T R_obj`` (jit/vmap-able); ``(p, R_obj)`` is the object's
+    ``pose()`` (a mesh: its file origin and rotation) or its ``position`` and ``rotation``."""
     rot = rotvec_matrix(wrist[3:6])
-    p = obj.position - wrist[0:3]
+    position, rotation = obj.pose() if hasattr(obj, "pose") else (obj.position, obj.rotation)
+    p = position - wrist[0:3]
     # R^T p and R^T R_obj as multiply-adds (no 3 x 3 dot, slow on XLA:CPU under vmap)
     new_p = rot[0] * p[0] + rot[1] * p[1] + rot[2] * p[2]
-    new_r = (rot[0][:, None] * obj.rotation[0][None, :] + rot[1][:, None] * obj.rotation[1][None, :]
-             + rot[2][:, None] * obj.rotation[2][None, :])
+    new_r = (rot[0][:, None] * rotation[0][None, :] + rot[1][:, None] * rotation[1][None, :]
+             + rot[2][:, None] * rotation[2][None, :])
     return posed(obj, new_p, new_r)
 
 

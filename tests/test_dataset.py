@@ -18,8 +18,7 @@ TINY = ["--population", "16", "--generations", "4", "--restarts", "1", "--grasps
 
 
 def _box_mesh(path, size):
-    """A box as an OBJ file (metres): every test object has the same topology, so the
-    searches share one compiled program."""
+    """A box as an OBJ file (metres)."""
     hx, hy, hz = (s / 2 for s in size)
     v = [(x, y, z) for x in (-hx, hx) for y in (-hy, hy) for z in (-hz, hz)]
     quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
@@ -32,8 +31,8 @@ def _box_mesh(path, size):
 @pytest.fixture(scope="module")
 def objects(tmp_path_factory):
     folder = tmp_path_factory.mktemp("objects")
-    for i, size in enumerate([(0.03, 0.03, 0.05), (0.04, 0.025, 0.03), (0.035, 0.035, 0.035)]):
-        _box_mesh(folder / f"box{i}.obj", size)
+    for i in range(3):  # one shape (one compiled search), three names (three seeds)
+        _box_mesh(folder / f"box{i}.obj", (0.03, 0.03, 0.05))
     return folder
 
 

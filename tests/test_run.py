@@ -101,9 +101,10 @@ def test_the_library_search_is_the_clis(small_run):
     result = problem.search(population_size=40, generations=40).run(jax.random.key(0), 40)
     report = problem.report(result.best_genome)
     r = result_of(small_run)
-    for key in ("joint_angles", "fingertips", "distal_directions", "fitness", "components",
+    for key in ("joint_angles", "distal_directions", "fitness", "components",
                 "weights", "rules", "quality"):
         assert report[key] == r[key], key
+    assert report["fingertips"] == list(r["fingertips"].values())
     assert int(result.state.evaluations) == r["evaluations"]
 
 
@@ -165,7 +166,7 @@ seed = 3
     (["--config", "/nonexistent/x.toml"], "config file not found"),
     (["--sphere-radius", "0"], "sphere_radius must be > 0"),
     (["--generations", "-5"], "generations must be >= 0"),
-    (["--hand", "shadow"], "hand must be one of"),
+    (["--hand", "cyborg"], "hand must be one of"),
     (["--bogus"], "unrecognized arguments"),
     (["--compile-threads", "-1"], "compile-threads must be >= 0, got -1"),
     (["--resume", "/nonexistent"], "no checkpoint"),
@@ -490,12 +491,13 @@ def test_run_config_round_trip_and_the_search_table(tmp_path):
                     "tournament_size = 4\ncrossover = 'uniform'\ncrossover_rate = 0.8\n"
                     "crossover_groups = 2\nmutation = 'uniform'\nmutation_rate = 0.2\n"
                     "mutation_scale = 0.2\nmutation_scale_final = 0.02\nbounds = 'clip'\n"
-                    "chunk = 5\nrestarts = 2\npick = 'physics'\n")
+                    "chunk = 5\nrestarts = 2\npick = 'physics'\ncandidates = 4\n"
+                    "candidate_distance = 0.3\n")
     cfg = resolve(toml=load_toml(path))
     assert cfg.search.population_size == 30 and cfg.search.num_elites == 3
     assert cfg.search.crossover == "uniform" and cfg.search.bounds == "clip"
-    assert (cfg.generations, cfg.seed, cfg.chunk, cfg.restarts, cfg.pick) == (
-        12, 4, 5, 2, "physics")
+    assert (cfg.generations, cfg.seed, cfg.chunk, cfg.restarts, cfg.pick, cfg.candidates,
+            cfg.candidate_distance) == (12, 4, 5, 2, "physics", 4, 0.3)
     table = cfg.search_table()
     assert tuple(table) == SEARCH_KEYS and table["population"] == 30
     assert table["mutation_scale_final"] == 0.02
