@@ -212,7 +212,11 @@ def make_object(cfg: RunConfig, hand=None):
         if cfg.position is not None:
             target = np.asarray(cfg.position, np.float64)
         else:
-            target = place_object(hand, verts - centre)
+            # clear of the palm by a link radius, so the links at the palm stay out of it
+            from jaxgrasp.hands import link_radii
+
+            target = place_object(hand, verts - centre,
+                                  clearance=float(np.max(np.asarray(link_radii(hand)))))
         return factory(cfg.object, **dims, rotation=rotation,
                        position=tuple(float(v) for v in target - centre))
     except (ValueError, OSError) as e:
