@@ -70,6 +70,7 @@ import numpy as np
 
 from jaxgrasp.hands import Coupling, Finger, FingerRoles, Hand, HandInfo, hand_from_fingers
 from jaxgrasp.kinematics import apply_couplings, forward_kinematics
+from jaxgrasp.placement import reach_center  # noqa: F401 (re-exported)
 from jaxgrasp.units import INCHES_PER_METRE
 
 __all__ = ["from_mjcf", "joint_angles", "joint_mapping", "qpos_of", "reach_center",
@@ -644,26 +645,3 @@ def qpos_of(model: mujoco.MjModel, hand: Hand, q) -> np.ndarray:
         if jid >= 0:
             qpos[model.jnt_qposadr[jid]] = v
     return qpos
-
-
-def reach_center(hand: Hand, num: int = 4096, seed: int = 0) -> np.ndarray:
-    """``[3]`` the centre of the fingertips' reachable workspace in front of the palm, in.
-
-    How it is found: ``num`` joint vectors drawn uniformly in the joint ranges (seeded), their
-    fingertips by forward kinematics; the samples whose every fingertip centre lies outside
-    all palm solids are kept (all of them when none is); the result is the mean over the
-    kept samples of each sample's fingertip centroid.
-    """
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
-    q = lo + (hi - lo) * rng.random((num,) + lo.shape)
-    tips = np.asarray(jax.jit(jax.vmap(lambda x: forward_kinematics(hand, x).fingertips))(
-        jnp.asarray(q, hand.lower.dtype)), np.float64)                     # [num, F, 3]
-    planes = np.asarray(hand.palm_planes, np.float64)
-    ok = np.ones(num, bool)
-    if planes.shape[0]:
-        clear = np.einsum("pkc,nfc->nfpk", planes[..., :3], tips) - planes[..., 3]
-        clear = np.where(np.linalg.norm(planes[..., :3], axis=-1) > 0, clear, -np.inf)
-        ok = np.all(clear.max(-1) > 0.0, axis=(1, 2))
-    keep = tips[ok] if ok.any() else tips
-    return keep.mean(axis=1).mean(axis=0)
