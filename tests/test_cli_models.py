@@ -89,8 +89,10 @@ def test_a_mesh_runs(tmp_path):
     assert np.isfinite(r["fitness"])
 
 
-@pytest.mark.parametrize("hand", ["shadow", pytest.param(ALLEGRO, marks=pytest.mark.skipif(
-    not os.path.exists(ALLEGRO), reason="needs ../shared/hands"))])
+@pytest.mark.parametrize("hand", [
+    pytest.param("shadow", marks=pytest.mark.slow),  # a five-finger search compiles for minutes
+    pytest.param(ALLEGRO, marks=pytest.mark.skipif(not os.path.exists(ALLEGRO),
+                                                   reason="needs ../shared/hands"))])
 def test_model_hands_run(hand, tmp_path):
     r = _run(["--hand", hand, "--preset", "small"], tmp_path)
     assert r["hand"]["model_file"] and os.path.exists(r["hand"]["model_file"])
