@@ -14,9 +14,11 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "safe_normalize",
+    "convex_hull_2d",
     "comps",
     "dot_c",
     "atan2_nonneg",
@@ -329,3 +331,24 @@ def segment_box_gap2_c(a, b, h, eps: float = 1e-12):
     e = excess(t_star)
     return e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
 
+
+def convex_hull_2d(points) -> np.ndarray:
+    """Counter-clockwise convex hull ``[H, 2]`` of ``[N, 2]`` points (NumPy; Andrew's monotone
+    chain), for drawing."""
+    pts = sorted({(float(x), float(y)) for x, y in np.round(points, 9)})
+    if len(pts) <= 2:
+        return np.array(pts).reshape(-1, 2)
+
+    def cross(o, a, b):
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower, upper = [], []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1])

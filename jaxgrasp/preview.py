@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxgrasp.geometry import convex_hull_2d
+
 __all__ = ["hand_meshes", "object_mesh", "write_preview", "preview_candidates",
            "HAND_COLOR", "OBJECT_COLOR"]
 
@@ -99,26 +101,6 @@ def capsule_meshes(starts, ends, radii):
     return verts, tris
 
 
-def _convex_hull_2d(points):
-    """Counter-clockwise convex hull ``[H, 2]`` of ``[N, 2]`` points (monotone chain)."""
-    pts = sorted({(float(x), float(y)) for x, y in np.round(points, 9)})
-    if len(pts) <= 2:
-        return np.array(pts).reshape(-1, 2)
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower, upper = [], []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    return np.array(lower[:-1] + upper[:-1])
-
 
 def _clip(polygon, normal, offset):
     """The part of a convex polygon ``[H, 3]`` with ``normal . x <= offset``."""
@@ -159,7 +141,7 @@ def palm_polygon(hand, margin=None):
     t = 2.0 * np.pi * np.arange(_PALM_SIDES) / _PALM_SIDES
     disc = margin * np.stack([np.cos(t), np.sin(t)], -1)
     xy = np.stack([(bases - origin) @ e1, (bases - origin) @ e2], -1)
-    hull = _convex_hull_2d((xy[:, None] + disc).reshape(-1, 2))
+    hull = convex_hull_2d((xy[:, None] + disc).reshape(-1, 2))
     poly = origin + hull[:, :1] * e1 + hull[:, 1:] * e2
     for kk in np.flatnonzero(real[p]):
         if kk != k:

@@ -40,6 +40,8 @@ from matplotlib.patches import Patch
 from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the '3d' projection)
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
+from jaxgrasp.geometry import convex_hull_2d
+
 __all__ = ["plot_grasp", "plot_convergence", "finger_names", "FINGER_COLORS", "VIEWS"]
 
 #: One colour per finger (cycled for hands with more fingers).
@@ -156,33 +158,13 @@ def _surface_polygons(verts, faces, max_faces=_MAX_OBJECT_FACES):
     return polys, np.array([_newell_normal(p) for p in polys]).reshape(-1, 3)
 
 
-def _convex_hull_2d(points):
-    """Counter-clockwise convex hull of ``[N, 2]`` points (Andrew's monotone chain)."""
-    pts = sorted({(float(x), float(y)) for x, y in np.round(points, 9)})
-    if len(pts) <= 2:
-        return np.array(pts)
-
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower, upper = [], []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    return np.array(lower[:-1] + upper[:-1])
-
 
 def _palm_polygon(base_positions, margin):
     """Rounded hull (at ``z = 0``) of discs of radius ``margin`` around the finger bases."""
     t = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
     disc = margin * np.stack([np.cos(t), np.sin(t)], axis=-1)
     xy = (np.asarray(base_positions, float)[:, None, :2] + disc[None]).reshape(-1, 2)
-    hull = _convex_hull_2d(xy)
+    hull = convex_hull_2d(xy)
     return np.concatenate([hull, np.zeros((len(hull), 1))], axis=1)
 
 
