@@ -17,7 +17,7 @@ mujoco = pytest.importorskip("mujoco")
 import jaxgrasp  # noqa: E402
 from jaxgrasp import mjcf  # noqa: E402
 from jaxgrasp.fitness import default_params  # noqa: E402
-from jaxgrasp.hands import get_hand, shadow_model_path  # noqa: E402
+from jaxgrasp.hands import get_hand, shadow_gym_model_path, shadow_model_path  # noqa: E402
 from jaxgrasp.kinematics import forward_kinematics  # noqa: E402
 from jaxgrasp.units import METRES_PER_INCH  # noqa: E402
 
@@ -98,12 +98,21 @@ def _shadow_tendon_path() -> str:
     return path
 
 
+def _shadow_gym_path() -> str:
+    """gymnasium-robotics' Shadow hand (skips where the package is not installed)."""
+    try:
+        return shadow_gym_model_path()
+    except ValueError:
+        pytest.skip("gymnasium-robotics is not installed (pip install 'jaxgrasp[gym]')")
+
+
 PATHS = {
     "shadow": lambda: (shadow_model_path(), None),
     "allegro": lambda: (_allegro_path(), None),
     "coupled": lambda: (_coupled_path(_tmp()), None),
     "shadow_subset": lambda: (shadow_model_path(), SHADOW_SUBSET),
     "shadow_tendon": lambda: (_shadow_tendon_path(), None),
+    "shadow_gym": lambda: (_shadow_gym_path(), None),
 }
 
 
@@ -187,17 +196,21 @@ def test_shadow_registry_and_warning():
     with pytest.raises(ValueError, match="MJCF"):
         get_hand("salisbury", fingertips=["a", "b"])
     try:
-        get_hand("shadow-gym")
+        gym = get_hand("shadow-gym")
     except ValueError as e:
         assert "gymnasium-robotics" in str(e)
         pytest.skip("gymnasium-robotics is not installed")
+    # gymnasium-robotics' Shadow hand: five fingers, the distal joints coupled by its tendons
+    assert gym.info.name == "shadow-gym" and gym.num_fingers == 5
+    assert len(gym.info.couplings) == 4 and dict(gym.info.fixed_joints).keys() == {
+        "robot0:WRJ1", "robot0:WRJ0"}
 
 
 # ----------------------------------------------------------------------------- kinematics
 
 
 @pytest.mark.parametrize("name", ["shadow", "allegro", "coupled", "shadow_subset",
-                                  "shadow_tendon"])
+                                  "shadow_tendon", "shadow_gym"])
 def test_fk_against_mujoco(name):
     hand, model = load(name)
     data = mujoco.MjData(model)
