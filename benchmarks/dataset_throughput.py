@@ -7,12 +7,12 @@ process and on a local Ray cluster of 1 and 2 workers, side by side in one run.
 Each setting runs ``python -m jaxgrasp.dataset`` on the same objects into a fresh folder
 (``--workers 0``: the one-machine loop in this process; ``N > 0``: ``--ray --ray-cpus N``) and
 reports the wall time, objects per second, grasps (candidates) per second and validated
-holding grasps per second, with the compile-once cost included (a persistent compilation
-cache in a fresh temporary folder, shared by the settings: the first setting pays for the
-compilation of each object shape, later ones read it).  For comparison: BODex (Chen et al.,
-"BODex: Scalable and Efficient Robotic Dexterous Grasp Synthesis Using Bilevel Optimization",
-ICRA 2025) reports about 50 grasps/s on one RTX 3090 before its simulation filter and over
-75 % simulation success.
+holding grasps per second, with the compile-once cost included: each setting starts from a
+fresh, empty persistent compilation cache (``JAXGRASP_CACHE_DIR``), so every setting pays for
+compiling each object's programs once, as a first data set on a new machine does.  For
+comparison: BODex (Chen et al., "BODex: Scalable and Efficient Robotic Dexterous Grasp
+Synthesis Using Bilevel Optimization", ICRA 2025) reports about 50 grasps/s on one RTX 3090
+before its simulation filter and over 75 % simulation success.
 
 Results: ``benchmarks/results/dataset-throughput_<device>.json`` (``--json`` elsewhere).
 """
@@ -72,10 +72,10 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory(prefix="jaxgrasp-dataset-bench-") as tmp:
-        os.environ.setdefault("JAXGRASP_CACHE_DIR", os.path.join(tmp, "xla"))
         print(f"{'mode':<14} {'workers':>7} {'objects':>7} {'grasps':>6} {'held':>5} "
               f"{'wall s':>8} {'objects/s':>9} {'held grasps/s':>13}")
         for w in args.workers:
+            os.environ["JAXGRASP_CACHE_DIR"] = os.path.join(tmp, f"xla-{w}")  # Ray workers too
             row = run_setting(args, w, os.path.join(tmp, f"out-{w}"))
             rows.append(row)
             print(f"{row['mode']:<14} {w:>7} {row['objects']:>7} {row['grasps']:>6} "
