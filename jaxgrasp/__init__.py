@@ -36,11 +36,13 @@ from jaxgrasp.objects import Box
 from jaxgrasp.problem import GraspProblem
 from jaxgrasp.search import (
     GraspSearch,
+    archive_state,
     best_restart,
     candidate_grasps,
     physics_pick,
     restart_keys,
     restart_state,
+    run_archived,
     run_restarts,
 )
 from jaxgrasp.shapes import Capsule, Cylinder, Ellipsoid, Sphere
@@ -73,7 +75,10 @@ __all__ = [
     "best_restart",
     "restart_state",
     "physics_pick",
+    # candidates
     "candidate_grasps",
+    "archive_state",
+    "run_archived",
     # the engine
     "GeneticSearch",
     "SearchConfig",

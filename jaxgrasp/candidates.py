@@ -11,15 +11,23 @@ searched gene measured in that gene's unit: a joint angle in radians, and (with 
 the palm position in inches divided by ``length_scale`` and the palm orientation as the angle
 of the rotation between the two (rad).  One number with one meaning: "some joint, or the palm,
 is at least this far apart".
+
+A search's population converges: at the end most of its members are copies of one grasp.
+:class:`Archive` keeps the distinct good grasps it passed on the way: after every chunk of
+generations, :func:`archive_update` merges the population into the archive and keeps the best
+``capacity`` members that differ pairwise by more than ``min_distance`` (the same greedy rule
+as :func:`distinct_top_k`), so the candidates come from the whole run, not only its end.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["grasp_distance", "distinct_top_k", "ranking"]
+__all__ = ["Archive", "archive_update", "empty_archive", "grasp_distance", "distinct_top_k",
+           "ranking"]
 
 
 def ranking(fitness, feasible, maximize: bool = True) -> np.ndarray:
@@ -75,3 +83,29 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         if len(chosen) == k:
             break
     return np.asarray(chosen, dtype=np.int64)
+
+
+class Archive(NamedTuple):
+    """Distinct good genomes met during a search (host arrays, ``M <= capacity``)."""
+
+    genomes: np.ndarray  # [M, D] flat genomes
+    fitness: np.ndarray  # [M]
+    feasible: np.ndarray  # [M] bool
+
+
+def empty_archive(num_genes: int) -> Archive:
+    """An archive with no members, for genomes of ``num_genes`` genes."""
+    return Archive(np.zeros((0, num_genes)), np.zeros(0), np.zeros(0, bool))
+
+
+def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
+                   min_distance: float = 0.2, maximize: bool = True) -> Archive:
+    """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
+    ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
+    (:func:`distinct_top_k`); the archive's members come first, so ties keep the older one."""
+    d = archive.genomes.shape[-1]
+    g = np.concatenate([archive.genomes, np.asarray(genomes, np.float64).reshape(-1, d)])
+    f = np.concatenate([archive.fitness, np.asarray(fitness, np.float64).reshape(-1)])
+    ok = np.concatenate([archive.feasible, np.asarray(feasible, bool).reshape(-1)])
+    keep = distinct_top_k(g, f, ok, capacity, min_distance, maximize=maximize)
+    return Archive(g[keep], f[keep], ok[keep])

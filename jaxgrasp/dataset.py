@@ -108,7 +108,7 @@ def grasp_object(args, name: str, path: str) -> dict:
     import jax
 
     from jaxgrasp import config, fitness
-    from jaxgrasp.search import candidate_grasps, run_restarts
+    from jaxgrasp.search import candidate_grasps, run_archived
 
     cfg = config.resolve(flags=dict(
         hand=args.hand, fingertips=tuple(args.fingertips) if args.fingertips else None,
@@ -118,11 +118,10 @@ def grasp_object(args, name: str, path: str) -> dict:
                     candidates=args.grasps, candidate_distance=args.candidate_distance)),
         valid_weights=set(fitness.TERMS))
     problem, obj, search = config.build(cfg)
-    key = jax.random.key(cfg.seed)
-    state = (run_restarts(search, key, cfg.restarts) if cfg.restarts > 1
-             else search.run(key)).state
+    state, archive = run_archived(search, jax.random.key(cfg.seed), cfg.chunk, cfg.candidates,
+                                  cfg.candidate_distance, cfg.restarts)
     found = candidate_grasps(search, state, cfg.candidates, cfg.candidate_distance,
-                             processes=args.processes)
+                             processes=args.processes, archive=archive)
     grasps = [config.candidate_record(problem, c) for c in found]
     return {"object": name, "file": os.path.abspath(path), "hand": problem.hand.info.name,
             "seed": cfg.seed, "wrist": cfg.wrist, "unit": "inch",

@@ -12,7 +12,7 @@ import os
 
 from jaxgrasp.config import ConfigError, RunConfig
 
-__all__ = ["load_checkpoint", "save_checkpoint", "summary", "write_outputs"]
+__all__ = ["load_archive", "load_checkpoint", "save_checkpoint", "summary", "write_outputs"]
 
 
 def _atomic_write(path: str, text: str):
@@ -21,13 +21,21 @@ def _atomic_write(path: str, text: str):
     os.replace(path + ".tmp", path)
 
 
-def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: float):
+def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: float,
+                    archive=None):
+    """The run so far, in ``directory``: the state, the history, the configuration and (with
+    ``--candidates``) the archive of distinct grasps (:func:`load_archive`)."""
     import numpy as np
 
     from jaxgrasp.evolve import save_state
 
     os.makedirs(directory, exist_ok=True)
     save_state(os.path.join(directory, "checkpoint.npz"), state)
+    if archive is not None:
+        tmp = os.path.join(directory, "archive.npz.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **archive._asdict())
+        os.replace(tmp, os.path.join(directory, "archive.npz"))
     tmp = os.path.join(directory, "history.npz.tmp")
     with open(tmp, "wb") as f:
         np.savez(f, **{k: np.asarray(v) for k, v in history.items()}, wall=wall)
@@ -57,6 +65,22 @@ def load_checkpoint(directory: str):
         raise ConfigError(f"--resume {directory}: unreadable checkpoint (its state does not hold "
                           f"the {k} restart(s) of run_config.json)")
     return cfg, state, history, wall
+
+
+def load_archive(directory: str):
+    """The :class:`~jaxgrasp.candidates.Archive` a checkpoint holds, or None."""
+    import numpy as np
+
+    from jaxgrasp.candidates import Archive
+
+    path = os.path.join(directory, "archive.npz")
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path) as a:
+            return Archive(*(a[f] for f in Archive._fields))
+    except (ValueError, KeyError, OSError) as e:
+        raise ConfigError(f"--resume {directory}: unreadable archive.npz ({e})") from None
 
 
 def _weighted(result: dict) -> dict:  # the terms that carry weight: summary and picture

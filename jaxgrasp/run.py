@@ -23,7 +23,13 @@ import time
 from jaxgrasp import config
 from jaxgrasp.config import PRESETS, ConfigError, RunConfig
 from jaxgrasp.objectives import OBJECTIVES
-from jaxgrasp.outputs import load_checkpoint, save_checkpoint, summary, write_outputs
+from jaxgrasp.outputs import (
+    load_archive,
+    load_checkpoint,
+    save_checkpoint,
+    summary,
+    write_outputs,
+)
 
 INTERRUPT_DIR = "jaxgrasp-interrupted"
 
@@ -144,16 +150,18 @@ class _StopOnInterrupt:
             self._previous = None
 
 
-def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=False,
-                checkpoint_dir=None, wall_before=0.0, executor=None):
+def search_loop(cfg: RunConfig, search, *, state=None, history=None, archive=None,
+                progress=False, checkpoint_dir=None, wall_before=0.0, executor=None):
     """Run the search in chunks (:func:`jaxgrasp.search.run_chunks`) with a progress bar,
     checkpoints and Ctrl-C; the history holds a value per generation (``restarts`` K > 1: a
-    row of K). Returns ``(state, history dict, wall seconds, interrupted)``; ``state`` is
-    None if a second Ctrl-C interrupted the initialisation."""
+    row of K); with ``cfg.candidates`` every chunk's population is merged into the archive of
+    distinct grasps (:func:`jaxgrasp.search.archive_state`). Returns ``(state, history dict,
+    wall seconds, interrupted, archive)``; ``state`` is None if a second Ctrl-C interrupted
+    the initialisation."""
     import jax
     import numpy as np
 
-    from jaxgrasp.search import best_restart, run_chunks
+    from jaxgrasp.search import ARCHIVE_PER_CANDIDATE, archive_state, best_restart, run_chunks
 
     history = history or {"best": [], "mean": [], "feasible_fraction": []}
     t0 = time.perf_counter()
@@ -164,9 +172,12 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
             if chunk is not None:
                 for k in history:  # [n], or [K, n] for restarts: stored per generation
                     history[k].extend(np.asarray(getattr(chunk, k)).T.tolist())
+                if cfg.candidates:
+                    archive = archive_state(archive, state, ARCHIVE_PER_CANDIDATE
+                                            * cfg.candidates, cfg.candidate_distance)
                 if checkpoint_dir:
                     save_checkpoint(checkpoint_dir, cfg, state, history,
-                                    wall_before + time.perf_counter() - t0)
+                                    wall_before + time.perf_counter() - t0, archive)
                 if progress:
                     best = float(state.best_fitness[() if cfg.restarts == 1 else
                                                     best_restart(search, state)])
@@ -183,7 +194,8 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, progress=Fa
         stop.restore()
     if progress:
         sys.stderr.write("\n")
-    return state, history, wall_before + time.perf_counter() - t0, interrupted or stop.requested
+    return (state, history, wall_before + time.perf_counter() - t0,
+            interrupted or stop.requested, archive)
 
 
 def main(argv=None) -> int:
@@ -197,8 +209,10 @@ def main(argv=None) -> int:
 def _main(args) -> int:
     if args.resume:
         cfg, state, history, wall = load_checkpoint(args.resume)
+        archive = load_archive(args.resume)
     else:
         cfg, state, history, wall = config_from_args(args), None, None, 0.0
+        archive = None
     out = args.out or args.resume
     if args.compile_threads < 0:
         raise ConfigError(f"compile-threads must be >= 0, got {args.compile_threads}")
@@ -211,8 +225,9 @@ def _main(args) -> int:
           if args.compile_threads else contextlib.nullcontext()) as pool:
         if pool is not None:
             pool.submit(problem.compile_report)
-        state, history, wall, interrupted = search_loop(
-            cfg, search, state=state, history=history, checkpoint_dir=out, wall_before=wall,
+        state, history, wall, interrupted, archive = search_loop(
+            cfg, search, state=state, history=history, archive=archive, checkpoint_dir=out,
+            wall_before=wall,
             progress=sys.stderr.isatty() if args.progress is None else args.progress,
             executor=pool)
         if interrupted and state is None:
@@ -220,7 +235,7 @@ def _main(args) -> int:
                   file=sys.stderr)
             return 130
         if interrupted:
-            save_checkpoint(out or INTERRUPT_DIR, cfg, state, history, wall)
+            save_checkpoint(out or INTERRUPT_DIR, cfg, state, history, wall, archive)
             print(f"jaxgrasp.run: interrupted at generation {int(state.generation.max())}; "
                   f"checkpoint in {out or INTERRUPT_DIR}/. Resume with: python -m jaxgrasp.run "
                   f"--resume {out or INTERRUPT_DIR}", file=sys.stderr)
@@ -232,9 +247,9 @@ def _main(args) -> int:
 
         restarts, held, candidates = None, None, None
         try:  # the hold test needs mujoco
-            if cfg.candidates:  # from every restart's final population
+            if cfg.candidates:  # from the archive and every restart's final population
                 candidates = candidate_grasps(search, state, cfg.candidates,
-                                              cfg.candidate_distance)
+                                              cfg.candidate_distance, archive=archive)
             if cfg.restarts > 1:  # report, plot and write the winning restart
                 restarts, w = state, best_restart(search, state)
                 if cfg.pick == "physics":

@@ -23,7 +23,9 @@ from jaxgrasp import evolve
 from jaxgrasp.evolve import EvolutionState, GeneticSearch, History, RunResult
 
 __all__ = [
+    "ARCHIVE_PER_CANDIDATE",
     "GraspSearch",
+    "archive_state",
     "best_restart",
     "candidate_grasps",
     "init_restarts",
@@ -32,8 +34,10 @@ __all__ = [
     "restart_keys",
     "restart_ranking",
     "restart_state",
+    "run_archived",
     "run_chunks",
     "run_restarts",
+    "state_members",
 ]
 
 
@@ -182,14 +186,37 @@ def physics_pick(hand, obj, search: GeneticSearch, state,
     return pick_held(search, state.best_fitness, state.best_feasible, held), held
 
 
+def state_members(state: EvolutionState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(genomes [N, D], fitness [N], feasible [N])``: every member of ``state``'s
+    population and its best (a batched state of restarts: all of theirs), as host arrays."""
+    d = state.population.shape[-1]
+    cat = lambda *xs: np.concatenate([np.asarray(x).reshape(-1, *tail) for x, tail in xs])
+    return (cat((state.population, (d,)), (state.best_genome, (d,))),
+            cat((state.fitness, ()), (state.best_fitness, ())),
+            cat((state.feasible, ()), (state.best_feasible, ())))
+
+
+def archive_state(archive, state: EvolutionState, capacity: int, min_distance: float = 0.2):
+    """``archive`` (:class:`jaxgrasp.candidates.Archive`; None: an empty one) with the members
+    of ``state`` merged in (:func:`jaxgrasp.candidates.archive_update`)."""
+    from jaxgrasp.candidates import archive_update, empty_archive
+
+    genomes, fitness, feasible = state_members(state)
+    if archive is None:
+        archive = empty_archive(genomes.shape[-1])
+    return archive_update(archive, genomes, fitness, feasible, capacity, min_distance)
+
+
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
                      min_distance: float = 0.2, validate: bool = True,
-                     processes: int | None = None, config=None) -> list[dict]:
-    """The best ``k`` distinct grasps of a search's final population(s), each checked in
-    MuJoCo: a list of dicts, best first in the engine's ranking.
+                     processes: int | None = None, config=None,
+                     archive=None) -> list[dict]:
+    """The best ``k`` distinct grasps of a search, each checked in MuJoCo: a list of dicts,
+    best first in the engine's ranking.
 
     The members of ``state``'s population (a batched state of restarts: all their
-    populations, and every restart's best) are ranked as the engine ranks and taken greedily
+    populations, and every restart's best) and of ``archive`` (the distinct grasps kept
+    during the run, :func:`archive_state`) are ranked as the engine ranks and taken greedily
     when farther than ``min_distance`` from every one taken
     (:func:`jaxgrasp.candidates.distinct_top_k`: the largest difference of one gene, rad for
     joints, in and rad for the wrist genes).  Each dict: ``genome`` (the pytree), ``rank``,
@@ -200,13 +227,11 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     from jaxgrasp.candidates import distinct_top_k
 
     problem = search.problem
-    d = state.population.shape[-1]
-    genomes = np.concatenate([np.asarray(state.population).reshape(-1, d),
-                              np.asarray(state.best_genome).reshape(-1, d)])
-    fitness = np.concatenate([np.asarray(state.fitness).reshape(-1),
-                              np.asarray(state.best_fitness).reshape(-1)])
-    feasible = np.concatenate([np.asarray(state.feasible).reshape(-1),
-                               np.asarray(state.best_feasible).reshape(-1)])
+    genomes, fitness, feasible = state_members(state)
+    if archive is not None:
+        genomes = np.concatenate([archive.genomes, genomes])
+        fitness = np.concatenate([archive.fitness, fitness])
+        feasible = np.concatenate([archive.feasible, feasible])
     chosen = distinct_top_k(genomes, fitness, feasible, k, min_distance)
     out = []
     for rank, i in enumerate(chosen):
@@ -223,6 +248,21 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
             c["physics"] = res.to_dict()
             c["holds"] = bool(res.success)
     return out
+
+
+#: Grasps an archive keeps per candidate asked for: room to pick ``k`` distinct ones that hold.
+ARCHIVE_PER_CANDIDATE = 4
+
+
+def run_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
+                 min_distance: float = 0.2, restarts: int = 1):
+    """The whole schedule of ``search`` (:func:`run_chunks`), with the population merged into
+    an archive of ``ARCHIVE_PER_CANDIDATE * k`` distinct grasps after every chunk
+    (:func:`archive_state`): ``(final state, archive)``, for :func:`candidate_grasps`."""
+    archive = None
+    for state, _ in run_chunks(search, key, chunk, restarts=restarts):
+        archive = archive_state(archive, state, ARCHIVE_PER_CANDIDATE * k, min_distance)
+    return state, archive
 
 
 # -- runs in chunks ----------------------------------------------------------------------------

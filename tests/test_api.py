@@ -18,7 +18,8 @@ EXPORTS = {
     "GraspContext", "TERMS", "RULES",
     # restarts
     "restart_keys", "run_restarts", "best_restart", "restart_state", "physics_pick",
-    "candidate_grasps",
+    # candidates
+    "candidate_grasps", "archive_state", "run_archived",
     # the engine
     "GeneticSearch", "SearchConfig", "EvolutionState", "History", "RunResult", "run_batch",
     "save_state", "load_state",
