@@ -512,15 +512,20 @@ def _force_test(model, data, state: np.ndarray, obj_body: int, oa: int, pos0: np
     ``force_duration`` s, checked ``force_checks`` times. ``oa`` is the object's free-joint
     qpos address, ``pos0``/``quat0`` its planned pose (model units), ``unit`` metres per
     model unit, ``axes`` [3, 3] world-from-hand rotation of the directions (default: the
-    world's axes). Returns ``({direction: DirectionResult}, all finite)``."""
+    world's axes). A direction whose simulation diverges (a non-finite pose, or MuJoCo's
+    divergence reset, which would put the object back where it started) fails. Returns
+    ``({direction: DirectionResult}, every direction stable)``."""
     sig = mujoco.mjtState.mjSTATE_INTEGRATION
     force = cfg.force_per_mass * cfg.object_mass
     nsteps = int(round(cfg.force_duration / cfg.timestep))
     checks = max(1, min(int(cfg.force_checks), nsteps))
     results = {}
     stable = True
+    bad = mujoco.mjtWarning.mjWARN_BADQACC
     for name in DIRECTIONS:
+        mujoco.mj_resetData(model, data)  # a clean start (after a divergence reset too)
         mujoco.mj_setState(model, data, state, sig)
+        resets = data.warning[bad].number  # MuJoCo resets the data when it diverges
         data.xfrc_applied[:] = 0.0
         direction = np.array(_DIR_VECTORS[name])
         data.xfrc_applied[obj_body, :3] = force * (direction if axes is None
@@ -534,7 +539,8 @@ def _force_test(model, data, state: np.ndarray, obj_body: int, oa: int, pos0: np
             done += n
             mujoco.mj_step(model, data, nstep=max(n, 1))
             p, qt = data.qpos[oa:oa + 3], data.qpos[oa + 3:oa + 7]
-            ok = bool(np.all(np.isfinite(p)) and np.all(np.isfinite(qt)))
+            ok = bool(np.all(np.isfinite(p)) and np.all(np.isfinite(qt))
+                      and data.warning[bad].number == resets)
             if not ok:
                 disp = ang = math.inf
                 break
@@ -597,7 +603,7 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
     stable &= ok
     stable &= not any(w.number for w in data.warning)
     return ValidationResult(
-        success=all(r.passed for r in results.values()),
+        success=stable and all(r.passed for r in results.values()),
         directions=results,
         max_penetration=ho0 / INCH,
         max_penetration_squeezed=ho1 / INCH,
@@ -1145,7 +1151,7 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
                               axes)
     stable &= ok and not any(w.number for w in data.warning)
     return ValidationResult(
-        success=all(r.passed for r in results.values()),
+        success=stable and all(r.passed for r in results.values()),
         directions=results,
         max_penetration=ho0 / per_inch,
         max_penetration_squeezed=ho1 / per_inch,

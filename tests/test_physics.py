@@ -106,6 +106,14 @@ def test_pinch_grasp_holds(hand, box):
     json.dumps(d)
 
 
+def test_a_diverging_simulation_never_holds(hand, box):
+    """MuJoCo resets a diverging simulation to its start, where the object has not moved: the
+    verdict must still be a failure (a force far beyond any contact's strength diverges)."""
+    r = P.validate_grasp(hand, box, pinch(), config=P.ValidationConfig(force_per_mass=1e14))
+    assert not r.stable and not r.success
+    assert not any(d.passed for d in r.directions.values())
+
+
 def test_open_hand_fails(hand, box):
     r = P.validate_grasp(hand, box, OPEN)
     assert not r.success
