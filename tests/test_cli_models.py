@@ -72,7 +72,9 @@ def _run(args, tmp_path):
 
 @pytest.mark.parametrize("args, kind", [
     (["--object", "sphere", "--radius", "1"], "sphere"),
-    (["--object", "capsule", "--radius", "0.75", "--height", "2"], "capsule"),
+    # the same path with another primitive: a minute of compiling on 2 cores
+    pytest.param(["--object", "capsule", "--radius", "0.75", "--height", "2"], "capsule",
+                 marks=pytest.mark.slow),
 ])
 def test_object_kinds_run(args, kind, tmp_path):
     r = _run(args, tmp_path)

@@ -386,7 +386,7 @@ def _problem(name):
     return jaxgrasp.GraspProblem(hand=hand, obj=box, params=params), box
 
 
-@pytest.mark.parametrize("name", ["shadow", "allegro"])
+@pytest.mark.parametrize("name", [pytest.param("shadow", marks=pytest.mark.slow), "allegro"])
 def test_fitness_finite(name):
     problem, box = _problem(name)
     for q in _random_q(problem.hand, 2, seed=4):  # eager: no compile of the whole fitness
