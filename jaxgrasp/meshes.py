@@ -2,7 +2,7 @@
 
 A mesh file (OBJ, STL, PLY; metres unless ``unit="in"``) is read with trimesh, scaled to
 inches and placed in the hand frame once, at load time.  The search reads two precomputed
-tables (both jit/vmap friendly, fixed shapes):
+tables (both jit/vmap friendly, fixed shapes padded to buckets: see **Buckets** below):
 
 * a **cell table**: a uniform grid of cubic cells over the bounding box grown by
   ``max_radius``; each cell lists the (at most ``K``, padded) triangles that lie within
@@ -26,6 +26,16 @@ tables (both jit/vmap friendly, fixed shapes):
 A cell that would list more than ``max_listed`` triangles keeps the nearest and warns: its
 areas may then be short.  The cost of a query grows with ``K`` (the largest list), which is
 set by the densest part of the mesh.
+
+**Buckets.**  The tables' shapes are padded to buckets, and every per-mesh number the queries
+use (table origins, spacings, real dims, the load pose: :class:`MeshLayout`) is an array
+leaf, so two meshes whose tables fall in the same buckets trace to the same program, and
+the persistent compilation cache compiles it once (a data set of many meshes).  The
+triangles ``T + 1``, the cells ``C`` and each signed-distance grid axis are padded to the
+next power of two (they only size the tables a query gathers from); the list width ``K`` to
+the next multiple of 8 (every query's cost grows with it).  Padding is never read and
+changes no result: cell and grid indices are clipped to the real dims, padding triangles
+and list entries are the far-away padding triangle.
 
 Contact planes on a mesh: the triangles closer than the reach are grouped by normal with a
 fixed greedy pass, nearest triangle first: a triangle whose normal is within
@@ -57,8 +67,8 @@ from jaxgrasp.objects import ObjectGeometry
 from jaxgrasp.shapes import MARGIN_CAP, _check_pose
 from jaxgrasp.units import INCHES_PER_METRE
 
-__all__ = ["Mesh", "MeshQuery", "load_mesh", "read_obj_groups", "PLANE_ANGLE_DEG",
-           "EXTENSIONS"]
+__all__ = ["Mesh", "MeshLayout", "MeshQuery", "load_mesh", "read_obj_groups",
+           "PLANE_ANGLE_DEG", "EXTENSIONS"]
 
 #: Facets whose normals differ by less than this count as one contact plane (degrees).
 PLANE_ANGLE_DEG = 30.0
@@ -277,55 +287,89 @@ def _convex_pieces(vertices, faces, label):
 
 
 class _MeshInfo:
-    """Static description of a :class:`Mesh` (the pytree's aux data; equal by identity)."""
+    """Static description of a :class:`Mesh` (the pytree's aux data; equal by identity):
+    ``label``, ``vertices``, ``faces``, ``pieces``, ``volume``, ``dims``, ``source``, the load
+    pose in float64 (``pose_position``, ``pose_rotation``: for :meth:`Mesh.geometry` only) and
+    ``max_radius``.  Of these only ``max_radius`` (a load setting) enters traced code."""
 
     def __init__(self, **kw):
         self.__dict__.update(kw)
+
+
+class MeshLayout(NamedTuple):
+    """Where a :class:`Mesh`'s tables lie (pytree leaves, float32 unless said; in).
+
+    They are arrays, not constants of the trace, so that two meshes whose tables have the
+    same (bucketed) shapes lower to the same program.
+
+    Attributes:
+        cell_origin: ``[3]`` the low corner of cell ``(0, 0, 0)``.
+        cell_size: ``[]`` the edge of a cell.
+        cell_dims: ``[3]`` int32 cells per axis (the real ones; rows of ``cells`` beyond
+            their product are padding and never read).
+        grid_origin: ``[3]`` grid point ``(0, 0, 0)`` of the signed-distance grid.
+        grid_step: ``[]`` the grid's spacing.
+        grid_cells: ``[3]`` int32 grid cells per axis (grid points - 1; entries of ``sdf``
+            beyond them are padding and never read).
+        pose_position: ``[3]`` where the file's origin was put at load (hand frame).
+        pose_rotation: ``[3, 3]`` the hand-from-file rotation at load.
+    """
+
+    cell_origin: jax.Array
+    cell_size: jax.Array
+    cell_dims: jax.Array
+    grid_origin: jax.Array
+    grid_step: jax.Array
+    grid_cells: jax.Array
+    pose_position: jax.Array
+    pose_rotation: jax.Array
 
 
 @jax.tree_util.register_pytree_node_class
 class Mesh:
     """A triangle mesh in the hand frame (in), built by :func:`load_mesh`.
 
-    Fields (pytree leaves): ``tris [T + 1, 15]`` triangle data (:func:`triangle_frames`; the
-    last one a far-away padding triangle), ``sharp [T + 1, 3]`` whether each triangle edge
-    is a sharp edge, ``cells [C, K]`` the triangles listed per cell, ``sdf [Gx, Gy, Gz, 8]``
-    the signed-distance grid (each grid cell's 8 corner values, x-major), ``position [3]``
-    the volume centroid, ``scale []`` the largest centroid-vertex distance.  ``info`` holds
-    the static rest (grid origins and spacings,
-    ``max_radius``, the drawing and the pieces).
+    Fields (pytree leaves), their shapes padded to buckets (:func:`load_mesh`):
+    ``tris [T', 15]`` triangle data (:func:`triangle_frames`; ``T' >= T + 1``, rows from
+    ``T`` on the far-away padding triangle), ``sharp [T', 3]`` whether each triangle edge is a
+    sharp edge, ``cells [C', K]`` the triangles listed per cell (``C' >= C``, padding entries
+    and rows the padding triangle), ``sdf [Gx', Gy', Gz', 8]`` the signed-distance grid (each
+    grid cell's 8 corner values, x-major; at least ``layout.grid_cells``), ``layout``
+    (:class:`MeshLayout`: origins, spacings, real dims, load pose), ``position [3]`` the
+    volume centroid, ``scale []`` the largest centroid-vertex distance, ``moved`` the pose
+    change since load.  ``info`` (static) holds the description (the drawing, the pieces,
+    the volume) and ``max_radius``, which stays a constant of the trace: it is a load setting,
+    the same for every mesh of a run, not a per-mesh number.
     """
 
     kind = "mesh"
 
-    def __init__(self, tris, sharp, cells, sdf, position, scale, info, moved=None):
+    def __init__(self, tris, sharp, cells, sdf, layout, position, scale, info, moved=None):
         self.tris, self.sharp, self.cells, self.sdf = tris, sharp, cells, sdf
-        self.position, self.scale, self.info = position, scale, info
+        self.layout, self.position, self.scale, self.info = layout, position, scale, info
         # (rotation [3, 3], translation [3]) from the load pose to the current one
         self.moved = (jnp.eye(3, dtype=jnp.float32), jnp.zeros(3, jnp.float32)) \
             if moved is None else moved
 
     def tree_flatten(self):
-        return (self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale,
-                self.moved), self.info
+        return (self.tris, self.sharp, self.cells, self.sdf, self.layout, self.position,
+                self.scale, self.moved), self.info
 
     def posed(self, position, rotation) -> Mesh:
         """This mesh with its file origin at ``position [3]`` (in) and hand-from-file
         ``rotation [3, 3]`` (traces: the tables stay in the load pose and queries are moved
         into it)."""
-        i = self.info
-        rot = jnp.asarray(rotation, jnp.float32) @ jnp.asarray(i.pose_rotation, jnp.float32).T
-        t = jnp.asarray(position, jnp.float32) - rot @ jnp.asarray(i.pose_position, jnp.float32)
-        return Mesh(self.tris, self.sharp, self.cells, self.sdf, self.position, self.scale,
-                    self.info, (rot, t))
+        lay = self.layout
+        rot = jnp.asarray(rotation, jnp.float32) @ lay.pose_rotation.T
+        t = jnp.asarray(position, jnp.float32) - rot @ lay.pose_position
+        return Mesh(self.tris, self.sharp, self.cells, self.sdf, lay, self.position,
+                    self.scale, self.info, (rot, t))
 
     def pose(self):
         """``(origin [3], rotation [3, 3])``: where the file's origin is (in) and the
         hand-from-file rotation, now (traceable)."""
         rot, t = self.moved
-        i = self.info
-        return (rot @ jnp.asarray(i.pose_position, jnp.float32) + t,
-                rot @ jnp.asarray(i.pose_rotation, jnp.float32))
+        return rot @ self.layout.pose_position + t, rot @ self.layout.pose_rotation
 
     def _in(self, p):
         """Hand-frame points ``[..., 3]`` in the load pose's frame."""
@@ -342,11 +386,11 @@ class Mesh:
         return cls(*rest, info, moved)
 
     def __repr__(self) -> str:
-        return f"Mesh({self.info.label}, {self.tris.shape[0] - 1} triangles, K={self.k})"
+        return f"Mesh({self.info.label}, {len(self.info.faces)} triangles, K={self.k})"
 
     @property
     def k(self) -> int:
-        """Triangles listed per cell."""
+        """Triangles listed per cell (the table's width, padding included)."""
         return int(self.cells.shape[-1])
 
     # -- description
@@ -371,10 +415,11 @@ class Mesh:
     # -- the tables
     def _gather(self, p):
         """``[..., K, 15]`` data of the triangles listed in the cell of each point."""
-        i = self.info
-        idx = jnp.floor((p - jnp.asarray(i.cell_origin, p.dtype)) / i.cell_size).astype(jnp.int32)
-        idx = jnp.clip(idx, 0, jnp.asarray(i.cell_dims) - 1)
-        flat = (idx[..., 0] * i.cell_dims[1] + idx[..., 1]) * i.cell_dims[2] + idx[..., 2]
+        lay = self.layout
+        idx = jnp.floor((p - lay.cell_origin) / lay.cell_size).astype(jnp.int32)
+        dims = lay.cell_dims
+        idx = jnp.clip(idx, 0, dims - 1)            # the real dims: padding rows never read
+        flat = (idx[..., 0] * dims[1] + idx[..., 1]) * dims[2] + idx[..., 2]
         tri_idx = self.cells[flat]
         sharp = None if self.sharp is None else self.sharp[tri_idx]
         return self.tris[tri_idx], sharp
@@ -383,12 +428,13 @@ class Mesh:
         """Trilinear signed-distance grid value ``[...]`` at points ``[..., 3]`` of the load
         pose's frame (outside the grid: the value at the nearest grid point plus the
         distance to it), in.  ``sdf`` stores each grid cell's eight corner values together:
-        one gather per point."""
-        i = self.info
-        cells = np.asarray(self.sdf.shape[:3])
-        g = (p - jnp.asarray(i.grid_origin, p.dtype)) / i.grid_step
-        gc = jnp.clip(g, 0.0, cells.astype(float))
-        outside = jnp.linalg.norm((g - gc) * i.grid_step, axis=-1)
+        one gather per point; the clipping uses the real grid (``layout.grid_cells``), so the
+        padding beyond it is never read."""
+        lay = self.layout
+        cells = lay.grid_cells
+        g = (p - lay.grid_origin) / lay.grid_step
+        gc = jnp.clip(g, 0.0, cells.astype(p.dtype))
+        outside = jnp.linalg.norm((g - gc) * lay.grid_step, axis=-1)
         i0 = jnp.clip(jnp.floor(gc).astype(jnp.int32), 0, cells - 1)
         f = gc - i0
         corner = self.sdf[i0[..., 0], i0[..., 1], i0[..., 2]]          # [..., 8]
@@ -441,7 +487,7 @@ class Mesh:
         return self._out(jnp.where(near[..., None], closest, step))
 
     def _grad(self, p, h=None):
-        h = self.info.grid_step * 0.5 if h is None else h
+        h = self.layout.grid_step * 0.5 if h is None else h
         e = jnp.eye(3, dtype=p.dtype) * h
         g = jnp.stack([self.grid_sdf(p + e[i]) - self.grid_sdf(p - e[i]) for i in range(3)], -1)
         n2 = jnp.sum(g * g, -1, keepdims=True)
@@ -648,7 +694,8 @@ def _sharp_edges(vertices, faces, angle_deg):
 
 
 def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m", *,
-              max_radius=0.5, cell_size=0.15, grid_step=0.125, max_listed=512) -> Mesh:
+              max_radius=0.5, cell_size=0.15, grid_step=0.125, max_listed=512,
+              bucket=True) -> Mesh:
     """Load a mesh file as a :class:`Mesh` (hand frame, inches).
 
     Args:
@@ -662,6 +709,9 @@ def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m"
         grid_step: spacing of the signed-distance grid, in.
         max_listed: most triangles a cell lists; a cell with more keeps the nearest ones and
             a warning says so.
+        bucket: pad the tables to bucket shapes (module docstring), so that meshes of
+            similar size share compiled programs; ``False`` keeps the mesh's own shapes
+            (the same results; for tests).
 
     Raises:
         ValueError: a missing file, an unsupported extension, an empty mesh, vertices with
@@ -700,11 +750,11 @@ def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m"
     else:
         pieces = [place(p) for p in pieces]
     return _build(vertices, faces, tri, pieces, label, path, float(scale), unit, position,
-                  rotation, max_radius, cell_size, grid_step, max_listed)
+                  rotation, max_radius, cell_size, grid_step, max_listed, bucket)
 
 
 def _build(vertices, faces, tri, pieces, label, path, scale, unit, position, rotation,
-           max_radius, cell_size, grid_step, max_listed) -> Mesh:
+           max_radius, cell_size, grid_step, max_listed, bucket) -> Mesh:
     import trimesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
@@ -737,13 +787,14 @@ def _build(vertices, faces, tri, pieces, label, path, scale, unit, position, rot
     margin = max_radius + grid_step
     g_origin = lo - margin
     g_dims = np.ceil((hi + margin - g_origin) / grid_step).astype(int) + 1
+    f32 = lambda v: jnp.asarray(v, jnp.float32)
+    layout = MeshLayout(f32(c_origin), f32(cell_size), jnp.asarray(c_dims, jnp.int32),
+                        f32(g_origin), f32(grid_step), jnp.asarray(g_dims - 1, jnp.int32),
+                        f32(position), f32(rotation))
     ax = [g_origin[i] + np.arange(g_dims[i]) * grid_step for i in range(3)]
     pts = jnp.asarray(np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3), jnp.float32)
-    cells = jnp.asarray(cells)
-    info = dict(cell_origin=tuple(float(v) for v in c_origin), cell_size=float(cell_size),
-                cell_dims=tuple(int(v) for v in c_dims))
-    dist = np.minimum(np.asarray(_table_distance(jnp.asarray(tris), cells, pts, **info)),
-                      max_radius)
+    dist = np.minimum(np.asarray(_table_distance(jnp.asarray(tris), jnp.asarray(cells), pts,
+                                                 layout)), max_radius)
     in_box = np.all((np.asarray(pts) >= lo - 1e-6) & (np.asarray(pts) <= hi + 1e-6), axis=1)
     wind = np.zeros(len(in_box))
     wind[in_box] = np.asarray(winding_number(pts[in_box], tri_j))
@@ -751,24 +802,52 @@ def _build(vertices, faces, tri, pieces, label, path, scale, unit, position, rot
     sdf = np.stack([sdf[dx:sdf.shape[0] - 1 + dx, dy:sdf.shape[1] - 1 + dy,
                         dz:sdf.shape[2] - 1 + dz]
                     for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)], axis=-1)
+    if bucket:
+        tris, sharp, cells, sdf = _pad_to_buckets(tris, sharp, cells, sdf)
 
-    info = _MeshInfo(**info,
-        grid_origin=tuple(float(v) for v in g_origin),
-        grid_step=float(grid_step), max_radius=float(max_radius), label=label,
+    info = _MeshInfo(max_radius=float(max_radius), label=label,
         vertices=vertices, faces=np.asarray(faces), pieces=[np.asarray(p) for p in pieces],
         volume=volume, pose_position=position, pose_rotation=rotation,
         dims={"scale": scale, "unit": unit, "extents": (hi - lo)},
         source={"file": path, "scale": scale, "unit": unit})
     scale_r = float(np.max(np.linalg.norm(vertices - centroid, axis=1)))
-    return Mesh(jnp.asarray(tris), jnp.asarray(sharp), cells, jnp.asarray(sdf),
-                jnp.asarray(centroid, jnp.float32), jnp.asarray(scale_r, jnp.float32), info)
+    return Mesh(jnp.asarray(tris), jnp.asarray(sharp), jnp.asarray(cells), jnp.asarray(sdf),
+                layout, f32(centroid), f32(scale_r), info)
 
 
-@functools.partial(jax.jit, static_argnames=("cell_origin", "cell_size", "cell_dims"))
-def _table_distance(tris, cells, points, cell_origin, cell_size, cell_dims):
+def _bucket(n: int) -> int:
+    """The bucket of a table length ``n``: the next power of two (at least 1)."""
+    return 1 << max(int(n) - 1, 0).bit_length()
+
+
+def _bucket_k(k: int) -> int:
+    """The bucket of the list width ``K``: the next multiple of 8 (a query's cost grows with
+    ``K``, so it is padded little; the other lengths only size the tables)."""
+    return -(-int(k) // 8) * 8
+
+
+def _pad_to_buckets(tris, sharp, cells, sdf):
+    """The tables padded to their buckets: ``tris``/``sharp`` rows to :func:`_bucket` of
+    ``T + 1`` (copies of the padding triangle, not sharp), ``cells`` to :func:`_bucket` of
+    ``C`` rows and :func:`_bucket_k` of ``K`` columns (entries: the padding triangle), each
+    ``sdf`` grid axis to :func:`_bucket` (edge values).  No lookup reads the padding: cell
+    and grid indices are clipped to the real dims (:class:`MeshLayout`), a padding triangle is
+    never within reach nor nearer than a real one, and it adds no area."""
+    pad_index = len(tris) - 1
+    n = _bucket(len(tris))
+    tris = np.pad(tris, [(0, n - len(tris)), (0, 0)], mode="edge")
+    sharp = np.pad(sharp, [(0, n - len(sharp)), (0, 0)])
+    c, k = cells.shape
+    cells = np.pad(cells, [(0, _bucket(c) - c), (0, _bucket_k(k) - k)],
+                   constant_values=pad_index)
+    sdf = np.pad(sdf, [(0, _bucket(g) - g) for g in sdf.shape[:3]] + [(0, 0)], mode="edge")
+    return tris, sharp, cells, sdf
+
+
+@jax.jit
+def _table_distance(tris, cells, points, layout):
     """``[P]`` distance from points to the nearest triangle their cell lists."""
-    info = _MeshInfo(cell_origin=cell_origin, cell_size=cell_size, cell_dims=cell_dims)
-    probe = Mesh(tris, None, cells, None, None, None, info)
+    probe = Mesh(tris, None, cells, None, layout, None, None, None)
 
     def one(block):
         t, _ = probe._gather(block)

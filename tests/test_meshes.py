@@ -240,3 +240,133 @@ def test_single_nonconvex_mesh_warns_and_uses_its_hull(tmp_path):
     with pytest.warns(UserWarning, match="convex hull"):
         m = load_mesh(path, unit="in")
     assert len(m.geometry().pieces) == 1
+
+
+# ----------------------------------------------------------------------------- buckets
+
+
+#: A quarter turn about z (hand from file).
+_QUARTER_TURN = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _box_file(path, extents, split=()):
+    """A box mesh file; ``split``: faces cut in three at their centroid (more triangles, the
+    same box, still closed)."""
+    tm = trimesh.creation.box(extents=extents)
+    verts, faces = list(tm.vertices), [f for i, f in enumerate(tm.faces) if i not in split]
+    for i in split:
+        a, b, c = tm.faces[i]
+        verts.append(tm.vertices[tm.faces[i]].mean(0))
+        g = len(verts) - 1
+        faces += [[a, b, g], [b, c, g], [c, a, g]]
+    trimesh.Trimesh(np.asarray(verts), np.asarray(faces), process=False).export(path)
+    return path
+
+
+def _queries(m, n=200, seed=11):
+    """Random hand-frame points around ``m``: near the surface, within the grid and beyond it."""
+    g = m.geometry()
+    lo, hi = g.vertices.min(0), g.vertices.max(0)
+    rng = np.random.default_rng(seed)
+    far = rng.uniform(lo - 1.5, hi + 1.5, (n // 2, 3))
+    return jnp.asarray(np.concatenate([_near_surface(m, n - n // 2, seed, 0.6), far]),
+                       jnp.float32)
+
+
+@jax.jit
+def _every_query(m, x):
+    """Every query of a mesh at points ``x [P, 3]`` (one program)."""
+    half = x.shape[0] // 2
+    ends = tuple(x[:half, i] for i in range(3)), tuple(x[half:, i] for i in range(3))
+    q = m.sphere_query(tuple(x.T), tuple(jnp.full(x.shape[0], v) for v in (0.0, 0.6, 0.8)),
+                       0.4)
+    out = {name: getattr(m, name)(x) for name in ("signed_distance", "closest_point",
+                                                  "surface_normal", "grid_sdf",
+                                                  "contact_margin")}
+    out.update({f"area {r}": m.sphere_area(x, r) for r in (0.3, 0.5)})
+    out.update({f"planes {r}": m.contact_planes(x, r) for r in (0.3, 0.5)})
+    out.update(contacts=m.fingertip_contacts(x, 0.375),
+               segment=m.segment_signed_distance_c(*ends),
+               query_sdf=m.query_signed_distance(q),
+               query_d2=m.query_surface_distance2(q),
+               query_split=m.query_normal_split(q),
+               query_area=m.query_sphere_area(q, 0.4),
+               query_planes=m.query_planes_within(q, 0.09),
+               moved=m.posed(x[0], _QUARTER_TURN).signed_distance(x),
+               pose=m.pose())
+    return out
+
+
+@pytest.fixture(scope="module")
+def ball_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mesh") / "ball.ply"
+    trimesh.creation.icosphere(subdivisions=2, radius=1.2).export(path)
+    return path
+
+
+_BALL_POSE = dict(unit="in", position=(0.3, -0.2, 2.5), rotation=_QUARTER_TURN)
+
+
+@pytest.mark.parametrize("shape", ["box", "ball"])
+def test_padded_tables_give_the_same_results(box_mesh, ball_path, tmp_path, shape):
+    if shape == "box":
+        path = _box_file(tmp_path / "box.stl", (2.0, 1.5, 1.0))
+        padded, kw = box_mesh, dict(unit="in", position=(0.0, 0.0, 3.0))
+    else:
+        path, kw = ball_path, _BALL_POSE
+        padded = load_mesh(path, **kw)
+    plain = load_mesh(path, bucket=False, **kw)
+    # the tables are padded (the test means something), the layout is the same
+    assert plain.tris.shape[0] == len(plain.info.faces) + 1
+    assert padded.tris.shape[0] > plain.tris.shape[0]
+    assert padded.k >= plain.k and padded.k % 8 == 0
+    assert padded.cells.shape[0] > plain.cells.shape[0]
+    assert all(a > b for a, b in zip(padded.sdf.shape[:3], plain.sdf.shape[:3], strict=True))
+    for a, b in zip(jax.tree.leaves(padded.layout), jax.tree.leaves(plain.layout), strict=True):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(np.asarray(plain.layout.grid_cells), plain.sdf.shape[:3])
+    assert np.prod(np.asarray(plain.layout.cell_dims)) == plain.cells.shape[0]
+
+    x = _queries(plain)
+    got, ref = _every_query(padded, x), _every_query(plain, x)
+    for name in ref:
+        for a, b in zip(jax.tree.leaves(got[name]), jax.tree.leaves(ref[name]), strict=True):
+            if "planes" in name:
+                np.testing.assert_array_equal(a, b, err_msg=name)
+            else:
+                np.testing.assert_allclose(a, b, rtol=1e-5, atol=2e-5, err_msg=name)
+
+
+def test_meshes_of_one_bucket_share_one_program(ball_path, tmp_path):
+    """Two different boxes (sizes, triangle counts, poses) in one bucket lower to the same
+    program; a mesh of another bucket lowers to another one and is right too."""
+    cube = load_mesh(_box_file(tmp_path / "a.stl", (1.0, 1.0, 1.0)), unit="in",
+                     position=(0.0, 0.0, 3.0))
+    other = load_mesh(_box_file(tmp_path / "b.stl", (1.1, 0.9, 1.2), split=(0,)),
+                      unit="in", position=(0.5, -0.2, 2.5), rotation=_QUARTER_TURN)
+    assert len(cube.info.faces) == 12 and len(other.info.faces) == 14
+    for a, b in zip(jax.tree.leaves(cube), jax.tree.leaves(other), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    x = _queries(cube, 64)
+    text = _every_query.lower(cube, x).as_text()
+    assert _every_query.lower(other, x).as_text() == text
+
+    ball = load_mesh(ball_path, **_BALL_POSE)
+    assert ball.tris.shape != cube.tris.shape
+    assert _every_query.lower(ball, x).as_text() != text
+    for m, ref in ((cube, Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 3.0))),
+                   (other, Box((1.1, 0.9, 1.2), position=(0.5, -0.2, 2.5),
+                               rotation=_QUARTER_TURN))):
+        x = _queries(m, 64)
+        got = _every_query(m, x)
+        exact = np.asarray(ref.signed_distance(x))
+        near = np.abs(exact) < 0.45
+        np.testing.assert_allclose(np.asarray(got["signed_distance"])[near], exact[near],
+                                   atol=1e-4)
+        np.testing.assert_allclose(got["area 0.3"], ref.sphere_area(x, 0.3), atol=2e-4)
+        np.testing.assert_array_equal(got["planes 0.3"], ref.contact_planes(x, 0.3))
+    x = _queries(ball)               # the shapes of the padded-tables test: compiled there
+    exact = point_triangle_distance_ref(np.asarray(x), _triangles(ball))
+    near = exact < 0.49
+    np.testing.assert_allclose(np.abs(_every_query(ball, x)["signed_distance"])[near],
+                               exact[near], atol=2e-5)
