@@ -130,3 +130,29 @@ def test_ray_survives_a_killed_worker(objects, local_run, tmp_path):
     starts = [f.name.rsplit(".", 1)[0] for f in log.iterdir()]
     assert starts.count(killed) >= 2  # it ran again elsewhere
     assert np.all([n.startswith("box") for n in starts])
+
+
+def test_ray_ctrl_c_then_the_same_command_finishes(objects, local_run, tmp_path):
+    """Ctrl-C (SIGINT) of a Ray run keeps every finished object's file, exits 130, and the same
+    command run again finishes the rest: the files equal the one-machine run's."""
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    argv = ["--objects", str(objects), "--out", str(out), "--ray", "--ray-cpus", "2", *TINY]
+    env = dict(os.environ,
+               PYTHONPATH=os.pathsep.join([os.getcwd(), os.environ.get("PYTHONPATH", "")]))
+    proc = subprocess.Popen([sys.executable, "-m", "jaxgrasp.dataset", *argv], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not list(out.glob("*.json")):
+        time.sleep(0.2)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    done = _files(out)
+    if proc.returncode == 130:  # interrupted with objects left: they are redone below
+        assert "interrupted" in stderr.decode() and len(done) < 3
+    else:  # every object was done before the signal arrived
+        assert proc.returncode == 0, stderr.decode()[-2000:]
+    assert all(done[f] == _files(local_run)[f] for f in done)  # no half-written file
+    assert dataset.main(argv) == 0
+    assert _files(out) == _files(local_run)
