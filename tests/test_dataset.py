@@ -132,6 +132,7 @@ def test_ray_survives_a_killed_worker(objects, local_run, tmp_path):
     assert np.all([n.startswith("box") for n in starts])
 
 
+@pytest.mark.slow  # a third Ray cluster and a resumed run: minutes on 2 cores
 def test_ray_ctrl_c_then_the_same_command_finishes(objects, local_run, tmp_path):
     """Ctrl-C (SIGINT) of a Ray run keeps every finished object's file, exits 130, and the same
     command run again finishes the rest: the files equal the one-machine run's."""
