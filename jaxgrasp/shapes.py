@@ -8,8 +8,11 @@ capsule is the object-frame ``z`` (as MuJoCo's), ``height`` the length of its cy
 (a capsule's is MuJoCo's ``2 * half-length``).
 
 Signed distance, closest point and outward normal are exact (the ellipsoid's closest point is
-the root of Eberly's one-dimensional equation, solved by a fixed safeguarded bisection and two
-Newton steps in a float32-safe variable).  Sphere area (the surface area inside a virtual
+the root of Eberly's one-dimensional equation in a float32-safe variable, solved by a few
+geometric bisections and monotone Newton steps, unrolled).  So is a link segment's smallest
+signed distance, except a cylinder's and the part of a segment inside an ellipsoid, where it is
+a golden-section search (an ellipsoid's outside distance comes from the segment's nearest point,
+found on the ellipsoid's shadow ellipse).  Sphere area (the surface area inside a virtual
 sphere of radius ``R`` at ``c``):
 
 * sphere: the exact cap area of two intersecting spheres;
@@ -64,7 +67,10 @@ BAND_NODES = 16
 ELLIPSOID_DIRECTIONS = 16
 ELLIPSOID_NODES = 8
 _BISECTIONS = 12                # ellipsoid area: boundary-angle bisection steps
-_ROOT_BISECTIONS = 24           # ellipsoid closest point: bisection steps, then 2 Newton steps
+_ROOT_GEOMETRIC = 7             # ellipsoid closest point: geometric bisections of the bracket,
+_ROOT_NEWTON = 4                # then Newton steps on F^(-1/2) from its lower end
+_SHADOW_GEOMETRIC = 4           # the same for a segment's shadow ellipse (2-D)
+_SHADOW_NEWTON = 3
 _GOLDEN = 24                    # golden-section steps of a segment's smallest signed distance
 _TINY = 1e-30
 
@@ -442,14 +448,17 @@ class _Primitive:
         """Smallest signed distance (in) of segments ``a -> b`` (hand frame, component form) to
         the shape; ``end_trim`` (in) shortens each segment at ``b``.  Exact for a sphere and a
         capsule; golden-section search of the (convex) signed distance along the segment for
-        a cylinder and an ellipsoid (parameter error ``0.618^24`` of the length)."""
+        a cylinder (parameter error ``0.618^24`` of the length); an ellipsoid's is exact where
+        the segment stays outside (:func:`ellipsoid_segment_nearest`), the golden-section
+        search over the part inside it where it enters."""
         la, lb = self._local_segment(a, b, end_trim)
         return self._segment_sdf(la, lb)
 
     def segment_gap2_c(self, a, b, end_trim=None):
         """Squared outside distance (in^2, 0 when touching or inside) of segments ``a -> b``
         to the shape (:meth:`segment_signed_distance_c`)."""
-        return jnp.square(jnp.maximum(self.segment_signed_distance_c(a, b, end_trim), 0.0))
+        la, lb = self._local_segment(a, b, end_trim)
+        return jnp.square(self._segment_gap(la, lb))
 
     def _local_segment(self, a, b, end_trim):
         a, b = _stack(a), _stack(b)
@@ -462,6 +471,10 @@ class _Primitive:
 
     def _segment_sdf(self, a, b):
         return _golden_min(lambda t: self._sdf(a + t[..., None] * (b - a)))
+
+    def _segment_gap(self, a, b):
+        """Outside distance ``[...]`` (0 when touching or inside) of object-frame segments."""
+        return jnp.maximum(self._segment_sdf(a, b), 0.0)
 
     def _planes(self, p, reach2):
         return (jnp.square(self._sdf(p)) < reach2).astype(p.dtype)
@@ -724,6 +737,39 @@ class Capsule(_Primitive):
 # ----------------------------------------------------------------------------- ellipsoid
 
 
+def _secular_root(k, c, geometric: int, newton: int):
+    """Root ``s > 0`` of Eberly's ``F(s) = sum_i (k_i / (s + c_i))^2 = 1`` -> ``s [...]``.
+
+    ``k``, ``c``: sequences of ``n`` components (arrays ``[...]`` or scalars), ``k_i >= 0``,
+    ``c_i >= 0`` with ``c = 0`` on the smallest axis.  ``F`` is convex and decreasing and
+    ``F^(-1/2)`` concave (Moré and Sorensen's secular equation), so a Newton step on
+    ``F^(-1/2) - 1`` never passes the root from below.  The bracket ``[max_i (k_i - c_i), |k|]``
+    (``F >= 1`` at the lower end: one term alone reaches 1) is first narrowed by ``geometric``
+    bisections at its geometric mean (near the plane of the smallest axis the root can lie
+    decades above the lower end), then ``newton`` steps climb from its lower end.  Unrolled,
+    component-wise: one elementwise chain.  Where no root exists (``F(0+) < 1``: a point on
+    the medial disc) ``s`` ends near 0.
+    """
+    def sq_terms(s):
+        return [jnp.square(ki / jnp.maximum(s + ci, _TINY)) for ki, ci in zip(k, c, strict=True)]
+
+    hi = jnp.sqrt(sum(ki * ki for ki in k))
+    lo = jnp.minimum(jnp.maximum(functools.reduce(jnp.maximum, [ki - ci for ki, ci in
+                                                                zip(k, c, strict=True)]),
+                                 _TINY), hi)
+    for _ in range(geometric):
+        m = jnp.sqrt(lo) * jnp.sqrt(hi)
+        above = sum(sq_terms(m)) > 1.0
+        lo, hi = jnp.where(above, m, lo), jnp.where(above, hi, m)
+    s = lo
+    for _ in range(newton):
+        q2 = sq_terms(s)
+        f = sum(q2)
+        df = sum(qi / jnp.maximum(s + ci, _TINY) for qi, ci in zip(q2, c, strict=True))
+        s = jnp.clip(s + f * (jnp.sqrt(f) - 1.0) / jnp.maximum(df, _TINY), lo, hi)
+    return s
+
+
 def ellipsoid_closest(radii, y):
     """Closest point of the ellipsoid ``sum (x_i / a_i)^2 = 1`` to object-frame points.
 
@@ -731,53 +777,89 @@ def ellipsoid_closest(radii, y):
     ``|y|`` in the first octant the closest point is ``x_i = a_i^2 y_i / (t + a_i^2)`` where
     ``t`` solves ``F(t) = sum (a_i y_i / (t + a_i^2))^2 = 1``, ``F`` decreasing.  In the
     variable ``s = t + a_min^2 > 0`` (float32-safe: no cancellation near ``-a_min^2``) the root
-    is bracketed by ``[a_min y_min, |a y|]``; :data:`_ROOT_BISECTIONS` bisection steps and two
-    clipped Newton steps reach float32 resolution.  A point on the plane ``y_min = 0`` whose
-    root lies at ``s = 0`` (inside, on the medial disc) takes ``x_min`` from the surface
-    equation.  ``radii [3]``, ``y [..., 3]`` -> ``(x [..., 3], outward normal [..., 3])``.
+    is found by :func:`_secular_root` (:data:`_ROOT_GEOMETRIC` geometric bisections, then
+    :data:`_ROOT_NEWTON` monotone Newton steps), to float32 resolution.  A point on the plane
+    ``y_min = 0`` whose root lies at ``s = 0`` (inside, on the medial disc) takes ``x_min``
+    from the surface equation.  ``radii [3]``, ``y [..., 3]`` -> ``(x [..., 3], outward normal
+    [..., 3])``.
     """
-    a = radii
-    a2 = a * a
-    amin = jnp.min(a)
-    onehot = (jnp.arange(3) == jnp.argmin(a)).astype(y.dtype)
-    c = a2 - amin * amin
-    ay = jnp.abs(y)
-    k = a * ay                                                 # [..., 3]
-    ymin = jnp.sum(ay * onehot, -1)
-    lo = amin * ymin
-    hi = jnp.maximum(jnp.sqrt(jnp.sum(k * k, -1)), lo)
-
-    def terms(s):
-        return k / jnp.maximum(s[..., None] + c, _TINY)
-
-    def fval(s):
-        return jnp.sum(jnp.square(terms(s)), -1) - 1.0
-
-    def bisect(_, bracket):
-        lo, hi = bracket
-        m = 0.5 * (lo + hi)
-        pos = fval(m) > 0.0
-        return jnp.where(pos, m, lo), jnp.where(pos, hi, m)
-
-    lo, hi = jax.lax.fori_loop(0, _ROOT_BISECTIONS, bisect, (lo, hi))
-
-    def newton(_, s):
-        q = terms(s)
-        f = jnp.sum(q * q, -1) - 1.0
-        df = -2.0 * jnp.sum(q * q / jnp.maximum(s[..., None] + c, _TINY), -1)
-        step = jnp.where(df < 0.0, f / jnp.where(df < 0.0, df, -1.0), 0.0)
-        return jnp.clip(s - step, lo, hi)
-
-    s = jax.lax.fori_loop(0, 2, newton, 0.5 * (lo + hi))
-    x = a2 * ay / jnp.maximum(s[..., None] + c, _TINY)
-    rest = jnp.sum(jnp.square(x / a) * (1.0 - onehot), -1)
+    a = [radii[i] for i in range(3)]
+    amin = jnp.min(radii)
+    first = jnp.argmin(radii)
+    onehot = [(first == i).astype(y.dtype) for i in range(3)]   # the smallest axis
+    c = [ai * ai - amin * amin for ai in a]
+    ay = [jnp.abs(y[..., i]) for i in range(3)]
+    k = [ai * yi for ai, yi in zip(a, ay, strict=True)]
+    s = _secular_root(k, c, _ROOT_GEOMETRIC, _ROOT_NEWTON)
+    x = [ai * ai * yi / jnp.maximum(s + ci, _TINY) for ai, yi, ci in zip(a, ay, c, strict=True)]
+    ymin = sum(oi * yi for oi, yi in zip(onehot, ay, strict=True))
+    rest = sum((1.0 - oi) * jnp.square(xi / ai) for oi, xi, ai in zip(onehot, x, a, strict=True))
+    rest0 = sum((1.0 - oi) * jnp.square(ki / jnp.maximum(ci, _TINY))
+                for oi, ki, ci in zip(onehot, k, c, strict=True))
     from_surface = amin * jnp.sqrt(jnp.maximum(1.0 - rest, 0.0))
-    direct = jnp.sum(x * onehot, -1)
-    rest0 = jnp.sum(jnp.square(k / jnp.maximum(c, _TINY)) * (1.0 - onehot), -1)
+    direct = sum(oi * xi for oi, xi in zip(onehot, x, strict=True))
     x_min = jnp.where(ymin > 0.0, direct, jnp.where(rest0 > 1.0, 0.0, from_surface))
-    x = jnp.where(onehot > 0, x_min[..., None], x)
+    x = jnp.stack([jnp.where(oi > 0, x_min, xi) for oi, xi in zip(onehot, x, strict=True)], -1)
     x = jnp.where(y < 0.0, -x, x)
-    return x, _unit(x / a2, (0.0, 0.0, 1.0))
+    return x, _unit(x / (radii * radii), (0.0, 0.0, 1.0))
+
+
+def ellipsoid_segment_nearest(radii, a, b):
+    """Parameters of the ellipsoid ``sum (x_i / r_i)^2 = 1`` against segments ``a + t (b - a)``
+    (object frame, ``a, b [..., 3]``): ``(t_ref [...], chord [...] bool, t0 [...], t1 [...])``.
+
+    Where the segment's line meets the solid (``chord``: the quadratic ``|(a + t d) / r|^2 = 1``
+    has roots ``t0 <= t1``), ``t_ref`` is the chord's midpoint.  Otherwise ``t_ref`` is the
+    line's point nearest the ellipsoid, exactly: the distance of a line to a convex body is the
+    distance of the line's projection ``q`` (a point) to the body's shadow on the plane normal
+    to ``d = b - a``; the shadow of the ellipsoid is the ellipse ``y^T M^-1 y = 1``,
+    ``M = E^T diag(r^2) E`` (``E``: an orthonormal basis of the plane), whose closest point to
+    ``q`` is Eberly's 2-D root (:func:`_secular_root`, :data:`_SHADOW_GEOMETRIC` and
+    :data:`_SHADOW_NEWTON` steps) in ``M``'s eigenbasis; the ellipsoid point above it (normal
+    ``n`` in the plane: ``x = r^2 n / |r n|``) fixes ``t_ref = (x - a) . d / |d|^2``.  The
+    distance along a line to a convex body is convex, so the segment's nearest point is at
+    ``clip(t_ref, 0, 1)``.
+    """
+    r2 = radii * radii
+    d = b - a
+    dd = jnp.sum(d * d, -1)
+    ok = dd > 1e-24
+    # the chord: |(a + t d) / r|^2 = 1
+    qa = jnp.sum(d * d / r2, -1)
+    qb = jnp.sum(a * d / r2, -1)
+    qc = jnp.sum(a * a / r2, -1) - 1.0
+    safe_qa = jnp.where(qa > 0.0, qa, 1.0)
+    disc = qb * qb - qa * qc
+    mid = -qb / safe_qa
+    half = jnp.sqrt(jnp.maximum(disc, 0.0)) / safe_qa
+    chord = ok & (disc > 0.0)
+    # the shadow ellipse in an orthonormal basis (e1, e2) of the plane normal to d
+    dn = _unit(d, (0.0, 0.0, 1.0))
+    helper = jnp.where(jnp.abs(dn[..., :1]) < 0.9, jnp.asarray([1.0, 0.0, 0.0], a.dtype),
+                       jnp.asarray([0.0, 1.0, 0.0], a.dtype))
+    e1 = _unit(jnp.cross(dn, helper), (1.0, 0.0, 0.0))
+    e2 = jnp.cross(dn, e1)
+    m11, m22 = jnp.sum(r2 * e1 * e1, -1), jnp.sum(r2 * e2 * e2, -1)
+    m12 = jnp.sum(r2 * e1 * e2, -1)
+    mean, dev = 0.5 * (m11 + m22), 0.5 * (m11 - m22)
+    rad = jnp.sqrt(dev * dev + m12 * m12)
+    l1, l2 = mean + rad, jnp.maximum(mean - rad, _TINY)       # major, minor eigenvalue
+    v = _unit(jnp.stack([jnp.where(dev >= 0.0, rad + dev, m12),
+                         jnp.where(dev >= 0.0, m12, rad - dev)], -1), (1.0, 0.0))
+    v1, v2 = v[..., 0], v[..., 1]                             # major axis (e1, e2 coefficients)
+    q1, q2 = jnp.sum(a * e1, -1), jnp.sum(a * e2, -1)
+    z1, z2 = v1 * q1 + v2 * q2, v1 * q2 - v2 * q1            # q in the eigenbasis
+    gap = l1 - l2
+    s = _secular_root((jnp.sqrt(l1) * jnp.abs(z1), jnp.sqrt(l2) * jnp.abs(z2)), (gap, 0.0),
+                      _SHADOW_GEOMETRIC, _SHADOW_NEWTON)
+    m1 = z1 / jnp.maximum(s + gap, _TINY)                     # the shadow's normal, eigenbasis
+    m2 = z2 / jnp.maximum(s, _TINY)
+    n1, n2 = v1 * m1 - v2 * m2, v2 * m1 + v1 * m2
+    n = _unit(n1[..., None] * e1 + n2[..., None] * e2, (1.0, 0.0, 0.0))
+    x = r2 * n / jnp.sqrt(jnp.sum(r2 * n * n, -1, keepdims=True))
+    t_line = jnp.sum((x - a) * d, -1) / jnp.where(ok, dd, 1.0)
+    t_ref = jnp.where(ok, jnp.where(chord, mid, t_line), 0.0)
+    return t_ref, chord, mid - half, mid + half
 
 
 @jax.tree_util.register_pytree_node_class
@@ -829,6 +911,27 @@ class Ellipsoid(_Primitive):
         inside = jnp.sum(jnp.square(p / self.radii), -1) < 1.0
         return x, n, jnp.where(inside, -dist, dist)
 
+    def _segment_end(self, a, b):
+        """Signed distance ``[...]`` at each segment's point nearest the ellipsoid (the exact
+        smallest signed distance unless the segment enters it) and the chord of
+        :func:`ellipsoid_segment_nearest`."""
+        t_ref, chord, t0, t1 = ellipsoid_segment_nearest(self.radii, a, b)
+        t = jnp.clip(t_ref, 0.0, 1.0)
+        return self._sdf(a + t[..., None] * (b - a)), chord, t0, t1
+
+    def _segment_gap(self, a, b):
+        sdf, _, _, _ = self._segment_end(a, b)
+        return jnp.maximum(sdf, 0.0)
+
+    def _segment_sdf(self, a, b):
+        sdf, chord, t0, t1 = self._segment_end(a, b)
+        lo, hi = jnp.maximum(t0, 0.0), jnp.minimum(t1, 1.0)
+        enters = chord & (lo <= hi)
+        lo, hi = jnp.where(enters, lo, 0.0), jnp.where(enters, hi, 0.0)
+        deep = _golden_min(lambda u: self._sdf(
+            a + (lo + u * (hi - lo))[..., None] * (b - a)))
+        return jnp.where(enters, jnp.minimum(deep, sdf), sdf)
+
     def _area(self, p, big_r):
         a = self.radii
         x, _, sdf = self._closest(p)
@@ -843,34 +946,53 @@ class Ellipsoid(_Primitive):
                                                                  / ELLIPSOID_DIRECTIONS)
         dirs = (jnp.cos(psi)[:, None] * e1[..., None, :]
                 + jnp.sin(psi)[:, None] * e2[..., None, :])     # [..., D, 3]
-        w0d, pd, r2 = w0[..., None, :], p[..., None, :], jnp.square(big_r)[..., None]
+        # |a w - p|^2 - R^2 at w = cos(g) w0 + sin(g) dir as a quadratic in (cos g - 1, sin g):
+        # small terms near the contact, so no cancellation (x = a w0 is the contact)
+        ad = a * dirs
+        r = x - p
+        f0 = jnp.square(sdf) - jnp.square(big_r)
+        rx2, xx = 2.0 * jnp.sum(r * x, -1)[..., None], jnp.sum(x * x, -1)[..., None]
+        rd2 = 2.0 * jnp.sum(r[..., None, :] * ad, -1)          # [..., D]
+        xd2 = 2.0 * jnp.sum(x[..., None, :] * ad, -1)
+        dd = jnp.sum(ad * ad, -1)
 
-        def f(g):                                               # [..., D] -> [..., D]
-            w = jnp.cos(g)[..., None] * w0d + jnp.sin(g)[..., None] * dirs
-            return jnp.sum(jnp.square(w * a - pd), -1) - r2
+        def f(c, s):                                            # cos g, sin g -> [..., D]
+            cm1 = jnp.where(c > 0.0, -s * s / (1.0 + jnp.maximum(c, 0.0)), c - 1.0)
+            return f0[..., None] + cm1 * (rx2 + cm1 * xx + s * xd2) + s * (rd2 + s * dd)
 
-        lo = jnp.zeros_like(dirs[..., 0])
-        hi = jnp.broadcast_to(g_hi[..., None], lo.shape)
-        f_lo, f_hi = f(lo), f(hi)
-        whole = f_hi <= 0.0
-        def bisect(_, state):
-            lo, f_lo, hi, f_hi = state
-            m = 0.5 * (lo + hi)
-            fm = f(m)
-            inside = fm <= 0.0
-            return (jnp.where(inside, m, lo), jnp.where(inside, fm, f_lo),
-                    jnp.where(inside, hi, m), jnp.where(inside, f_hi, fm))
+        # bisection of [0, g_hi]: after i steps the bracket is [lo, lo + h_i], h_i = g_hi / 2^i,
+        # and its midpoint's (cos, sin) is lo's rotated by h_(i+1) (one angle per contact)
+        shape = dd.shape
+        lo = jnp.zeros(shape, p.dtype)
+        c_lo, s_lo = jnp.ones(shape, p.dtype), jnp.zeros(shape, p.dtype)
 
-        lo, f_lo, hi, f_hi = jax.lax.fori_loop(0, _BISECTIONS, bisect, (lo, f_lo, hi, f_hi))
+        def turn(c, s, h):                                      # (cos, sin) of angle + h
+            ch, sh = jnp.cos(h)[..., None], jnp.sin(h)[..., None]
+            return c * ch - s * sh, s * ch + c * sh
+
+        for i in range(_BISECTIONS):
+            h = g_hi * 0.5 ** (i + 1)
+            c_m, s_m = turn(c_lo, s_lo, h)
+            inside = f(c_m, s_m) <= 0.0
+            lo = jnp.where(inside, lo + h[..., None], lo)
+            c_lo, s_lo = jnp.where(inside, c_m, c_lo), jnp.where(inside, s_m, s_lo)
+        h = g_hi * 0.5 ** _BISECTIONS
+        f_lo, f_hi = f(c_lo, s_lo), f(*turn(c_lo, s_lo, h))
+        whole = f(*turn(1.0, 0.0, g_hi)) <= 0.0
         span = f_hi - f_lo
-        g_max = lo + (hi - lo) * jnp.clip(-f_lo / jnp.where(span > 0, span, 1.0), 0.0, 1.0)
-        g_max = jnp.where(whole, hi, g_max)
+        g_max = lo + h[..., None] * jnp.clip(-f_lo / jnp.where(span > 0, span, 1.0), 0.0, 1.0)
+        g_max = jnp.where(whole, g_hi[..., None], g_max)
         x_n = jnp.asarray(_EL_X, p.dtype)
         w_n = jnp.asarray(_EL_W, p.dtype)
         g = 0.5 * g_max[..., None] * (x_n + 1.0)               # [..., D, N]
-        w = (jnp.cos(g)[..., None] * w0d[..., None, :]
-             + jnp.sin(g)[..., None] * dirs[..., None, :])      # [..., D, N, 3]
-        element = jnp.prod(a) * jnp.linalg.norm(w / a, axis=-1) * jnp.sin(g)
-        radial = 0.5 * g_max * jnp.sum(w_n * element, -1)       # [..., D]
-        area = jnp.sum(radial, -1) * (2.0 * math.pi / ELLIPSOID_DIRECTIONS)
+        c, sn = jnp.cos(g), jnp.sin(g)
+        # the area element |w / a| prod(a) sin(g) of the map w -> a w, with
+        # |w / a|^2 = c^2 |w0 / a|^2 + 2 c s (w0 / a) . (dir / a) + s^2 |dir / a|^2
+        wa, da = w0 / a, dirs / a
+        ww = jnp.sum(wa * wa, -1)[..., None, None]
+        wd2 = 2.0 * jnp.sum(wa[..., None, :] * da, -1)[..., None]
+        dda = jnp.sum(da * da, -1)[..., None]
+        stretch = jnp.sqrt(jnp.maximum(c * (c * ww + sn * wd2) + sn * sn * dda, 0.0))
+        radial = 0.5 * g_max * jnp.sum(w_n * stretch * sn, -1)  # [..., D]
+        area = jnp.prod(a) * jnp.sum(radial, -1) * (2.0 * math.pi / ELLIPSOID_DIRECTIONS)
         return jnp.where(jnp.abs(sdf) < big_r, area, 0.0)

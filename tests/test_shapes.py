@@ -167,6 +167,99 @@ def test_segment_distances(kind):
     np.testing.assert_allclose(gap2, np.maximum(got, 0) ** 2, atol=1e-5)
 
 
+def _ellipsoid_sdf_ref(radii, p):
+    """Float64 signed distance to the ellipsoid ``sum (x_i / a_i)^2 = 1`` of points ``[..., 3]``
+    off its coordinate planes: Eberly's root ``t`` by 200 bisections of
+    ``(-a_min^2, |a y|]`` (independent of the library's steps)."""
+    a = np.asarray(radii, float)
+    y = np.abs(np.asarray(p, float))
+    lo = np.full(y.shape[:-1], -np.min(a) ** 2)
+    hi = np.linalg.norm(a * y, axis=-1)
+    for _ in range(200):
+        t = 0.5 * (lo + hi)
+        above = np.sum((a * y / (t[..., None] + a * a)) ** 2, -1) > 1.0
+        lo, hi = np.where(above, t, lo), np.where(above, hi, t)
+    x = a * a * y / (0.5 * (lo + hi)[..., None] + a * a)
+    d = np.linalg.norm(y - x, axis=-1)
+    return np.where(np.sum((y / a) ** 2, -1) < 1.0, -d, d)
+
+
+def test_ellipsoid_closest_point_near_its_medial_plane():
+    # points 1e-2 .. 1e-9 in off the plane of the smallest axis, inside and just outside: the
+    # root lies decades above the start of its bracket there (float32 resolution, as elsewhere)
+    radii = np.array([1.0, 1.6, 2.2])
+    rng = np.random.default_rng(6)
+    p = rng.uniform(-1.1, 1.1, (400, 3)) * radii
+    p[:, 0] = rng.choice([-1, 1], 400) * 10 ** rng.uniform(-9, -2, 400)
+    p = p.astype(np.float32)
+    obj = Ellipsoid(radii)
+    got = np.asarray(jax.jit(obj.signed_distance)(jnp.asarray(p)))
+    np.testing.assert_allclose(got, _ellipsoid_sdf_ref(radii, p), atol=5e-5)
+    on = np.asarray(jax.jit(obj.closest_point)(jnp.asarray(p)), float)
+    np.testing.assert_allclose(np.sqrt(np.sum((on / radii) ** 2, -1)), 1.0, atol=5e-5)
+
+
+def _segment_min_ref(f, a, b, n=2001):
+    """Smallest value of a convex ``f(points [..., 3])`` over segments ``a -> b`` ``[S, 3]``:
+    ``n`` samples, then 60 ternary steps in float64 around the best one."""
+    t = np.linspace(0.0, 1.0, n)
+    vals = f(a[:, None] + t[None, :, None] * (b - a)[:, None])
+    i = np.argmin(vals, 1)
+    lo, hi = t[np.maximum(i - 1, 0)], t[np.minimum(i + 1, n - 1)]
+    at = lambda s: f(a + s[:, None] * (b - a))
+    for _ in range(60):
+        m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
+        left = at(m1) < at(m2)
+        lo, hi = np.where(left, lo, m1), np.where(left, m2, hi)
+    return np.minimum(at(0.5 * (lo + hi)), vals.min(1))
+
+
+def test_ellipsoid_segment_distance_against_float64_sampling():
+    # segments that miss the ellipsoid, graze it from outside and inside, cross it, lie within
+    # it, and short and zero-length ones; hand frame, some with an end trim; the smallest
+    # signed distance and the outside distance within the closest point's float32 bound
+    make, radii = SHAPES["ellipsoid"]
+    obj = make()
+    radii = np.asarray(radii)
+    rng = np.random.default_rng(8)
+    n = 60
+    u = rng.normal(size=(n, 3))
+    surf = u / np.linalg.norm(u, axis=1, keepdims=True) * radii
+    nrm = surf / radii**2
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tan = np.cross(nrm, rng.normal(size=(n, 3)))
+    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
+    off = 10 ** rng.uniform(-3.5, -0.5, (n, 1))
+    start = rng.uniform(-1.0, 0.2, (n, 1)) * 2.0
+    a = np.concatenate([
+        rng.normal(size=(n, 3)) * radii * 1.5,                     # anywhere
+        surf + off * nrm + start * tan,                             # grazing from outside
+        surf - off * nrm + start * tan,                             # a shallow chord
+        rng.uniform(-0.6, 0.6, (n, 3)) * radii,                     # inside
+        surf + off * nrm])                                          # short and zero length
+    b = np.concatenate([
+        a[:n] + rng.normal(size=(n, 3)) * 1.5,
+        a[n:2 * n] + 2.0 * tan, a[2 * n:3 * n] + 2.0 * tan,
+        rng.uniform(-0.6, 0.6, (n, 3)) * radii,
+        a[4 * n:] + rng.normal(size=(n, 3)) * 1e-3 * (rng.random((n, 1)) < 0.7)])
+    trim = np.where(rng.random(len(a)) < 0.3, rng.uniform(0.0, 0.5, len(a)), 0.0)
+    length = np.linalg.norm(b - a, axis=1, keepdims=True)
+    keep = np.maximum(1.0 - trim[:, None] / np.maximum(length, 1e-9), 0.0)
+    hand_a = (a @ ROT.T + POS).astype(np.float32)
+    hand_b = (b @ ROT.T + POS).astype(np.float32)
+    la = (hand_a.astype(float) - POS) @ ROT                         # the float32 inputs' frame
+    lb = (hand_b.astype(float) - POS) @ ROT
+    ref = _segment_min_ref(lambda x: _ellipsoid_sdf_ref(radii, x), la, la + keep * (lb - la))
+    comp = lambda v: tuple(jnp.asarray(v[:, i]) for i in range(3))
+    trim32 = jnp.asarray(trim, jnp.float32)
+    signed = np.asarray(jax.jit(obj.segment_signed_distance_c)(comp(hand_a), comp(hand_b),
+                                                                 trim32))
+    gap2 = np.asarray(jax.jit(obj.segment_gap2_c)(comp(hand_a), comp(hand_b), trim32))
+    np.testing.assert_allclose(signed, ref, atol=5e-5)
+    np.testing.assert_allclose(np.sqrt(gap2), np.maximum(ref, 0.0), atol=5e-5)
+    assert np.any(ref < 0) and np.any((ref > 0) & (ref < 1e-2))   # both kinds were tested
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_jit_vmap_equal_plain_and_geometry(kind):
     obj = SHAPES[kind][0]()
