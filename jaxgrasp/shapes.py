@@ -232,12 +232,14 @@ def _hemisphere_area(r, h, rho, z, big_r):
 
 def _golden_min(f, iterations: int = _GOLDEN):
     """Smallest value of a unimodal ``f(t)`` over ``t in [0, 1]`` (golden-section search plus
-    both ends; ``f`` maps ``[...]`` parameters to ``[...]`` values)."""
+    both ends; ``f`` maps ``[...]`` parameters to ``[...]`` values, broadcasting a leading
+    axis: the ends and the first two points are one call)."""
     g = (math.sqrt(5.0) - 1.0) / 2.0
-    f0 = f(jnp.zeros(()))
+    shape = jax.eval_shape(f, jnp.zeros(())).shape
+    first = jnp.asarray([0.0, 1.0, 1.0 - g, g]).reshape((4,) + (1,) * len(shape))
+    f0, f_end, f1, f2 = f(jnp.broadcast_to(first, (4, *shape)))
     lo, hi = jnp.zeros_like(f0), jnp.ones_like(f0)
     x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
-    f1, f2 = f(x1), f(x2)
     def step(_, state):
         lo, hi, x1, x2, f1, f2 = state
         left = f1 < f2
@@ -250,7 +252,7 @@ def _golden_min(f, iterations: int = _GOLDEN):
 
     lo, hi, x1, x2, f1, f2 = jax.lax.fori_loop(0, iterations, step,
                                                (lo, hi, x1, x2, f1, f2))
-    return jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(f0, f(jnp.ones(()))))
+    return jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(f0, f_end))
 
 
 # ----------------------------------------------------------------------------- drawing
