@@ -63,9 +63,15 @@ def _segments(ctx: GraspContext):
 
 
 def _link_radius(hand: Hand, f=None, j=None):
-    """The link radius: the shared scalar, or link ``(f, j)``'s (``f`` may be a slice)."""
+    """The link radius: the shared scalar, or link ``(f, j)``'s (``f`` may be a slice).
+
+    A radius known at trace time is indexed in NumPy, so that it stays known (the link rules
+    choose their exact path from it).
+    """
     r = hand.link_radius
-    return r if jnp.ndim(r) == 0 else r[f, j]
+    known = static_value(r)
+    r = r if known is None else known
+    return r if np.ndim(r) == 0 else r[f, j]
 
 
 def _tip_radius(hand: Hand, f=None):
