@@ -2,7 +2,8 @@
 process and on a local Ray cluster of 1 and 2 workers, side by side in one run.
 
     python -m benchmarks.dataset_throughput --objects DIR [--hand H] [--grasps 8]
-        [--population 400] [--generations 5000] [--restarts 4] [--workers 0 1 2] [--json FILE]
+        [--population 400] [--generations 5000] [--restarts 4] [--objective paper]
+        [--workers 0 1 2] [--json FILE]
 
 Each setting runs ``python -m jaxgrasp.dataset`` on the same objects into a fresh folder
 (``--workers 0``: the one-machine loop in this process; ``N > 0``: ``--ray --ray-cpus N``) and
@@ -40,6 +41,7 @@ def parse_args(argv=None):
     p.add_argument("--generations", type=int, default=5000)
     p.add_argument("--restarts", type=int, default=4)
     p.add_argument("--wrist", default="free")
+    p.add_argument("--objective", default="paper", help="the search's objective (paper, hold, ...)")
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2],
                    help="0: one process; N: a local Ray cluster of N CPUs")
     p.add_argument("--json", metavar="FILE")
@@ -52,7 +54,7 @@ def run_setting(args, workers: int, out: str) -> dict:
     argv = ["--objects", args.objects, "--out", out, "--hand", args.hand, "--grasps",
             str(args.grasps), "--population", str(args.population), "--generations",
             str(args.generations), "--restarts", str(args.restarts), "--wrist", args.wrist,
-            "--no-progress"]
+            "--objective", args.objective, "--no-progress"]
     if workers:
         argv += ["--ray", "--ray-cpus", str(workers)]
     t0 = time.perf_counter()
@@ -70,7 +72,10 @@ def run_setting(args, workers: int, out: str) -> dict:
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    path = args.json or common.result_path("dataset-throughput")
     rows = []
+    result = {"benchmark": "dataset-throughput", "settings": vars(args), "rows": rows,
+              "bodex_grasps_per_s": BODEX_GRASPS_PER_S}
     with tempfile.TemporaryDirectory(prefix="jaxgrasp-dataset-bench-") as tmp:
         print(f"{'mode':<14} {'workers':>7} {'objects':>7} {'grasps':>6} {'held':>5} "
               f"{'wall s':>8} {'objects/s':>9} {'held grasps/s':>13}")
@@ -81,11 +86,10 @@ def main(argv=None) -> dict:
             print(f"{row['mode']:<14} {w:>7} {row['objects']:>7} {row['grasps']:>6} "
                   f"{row['held']:>5} {row['wall_s']:8.1f} {row['objects_per_s']:9.4f} "
                   f"{row['held_grasps_per_s']:13.4f}", flush=True)
+            common.write_json(path, result)  # the settings done so far survive a cut run
     print(f"BODex (published): {BODEX_GRASPS_PER_S} grasps/s on one RTX 3090 before its "
           "simulation filter, > 75 % simulation success")
-    result = {"benchmark": "dataset-throughput", "settings": vars(args), "rows": rows,
-              "bodex_grasps_per_s": BODEX_GRASPS_PER_S}
-    return common.finish(result, args.json or common.result_path("dataset-throughput"))
+    return common.finish(result, path)
 
 
 if __name__ == "__main__":

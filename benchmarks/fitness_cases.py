@@ -2,15 +2,19 @@
 side in one process, with the ratio to the Salisbury hand on the paper's box.
 
     python -m benchmarks.fitness_cases [--population 4000] [--hands salisbury shadow PATH.xml]
-        [--objects box sphere cylinder capsule ellipsoid mesh] [--mesh PATH] [--json FILE]
+        [--objects box sphere cylinder capsule ellipsoid mesh] [--mesh PATH]
+        [--mesh-subdivide N] [--json FILE]
 
 Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.run --hand H
 --object K``: the paper's objective, every default rule, the object placed where the hand
 reaches), its fitness ``jit(vmap(problem.fitness))`` over ``--population`` random in-range
 genomes, the object an argument as in the search.  Per case: compile seconds, the median of
 ``--repeats`` timed calls, evaluations per second, and the time per evaluation relative to
-the first case (the Salisbury hand on the box).  The speed targets: a Shadow-hand evaluation
-at most 3x a Salisbury one, every object within 3x of the box.
+the first case (the Salisbury hand on the box) and to the same hand on the box.  The speed
+targets: a Shadow-hand evaluation at most 3x a Salisbury one, every object within 3x of the
+box.  ``--mesh-subdivide N`` splits every face of ``--mesh`` into four, ``N`` times
+(``trimesh``'s midpoint subdivision: the same surface with 4^N times the faces), for a mesh of
+a few thousand faces.
 
 Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewhere).
 """
@@ -18,6 +22,8 @@ Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewher
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -44,6 +50,8 @@ def parse_args(argv=None):
     p.add_argument("--objects", nargs="+", default=["box", "sphere", "cylinder", "capsule",
                                                     "ellipsoid", "mesh"])
     p.add_argument("--mesh", metavar="PATH", help="the mesh file of the 'mesh' case (metres)")
+    p.add_argument("--mesh-subdivide", type=int, default=0, metavar="N",
+                   help="subdivide the mesh N times (4^N times the faces)")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
@@ -73,11 +81,27 @@ def measure(flags: dict, population: int, repeats: int, seed: int) -> dict:
             "feasible_fraction": float(np.mean(np.asarray(feasible)))}
 
 
+def subdivided(path: str, times: int, folder: str) -> str:
+    """``path`` with each face split into four ``times`` times, written as OBJ into ``folder``."""
+    import trimesh
+
+    mesh = trimesh.load(path, force="mesh")
+    for _ in range(times):
+        mesh = mesh.subdivide()
+    out = os.path.join(folder, f"{os.path.splitext(os.path.basename(path))[0]}_x{4 ** times}.obj")
+    mesh.export(out)
+    print(f"{path}: subdivided {times} times, {len(mesh.faces)} faces", flush=True)
+    return out
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.mesh and args.mesh_subdivide > 0:
+        args.mesh = subdivided(args.mesh, args.mesh_subdivide, tempfile.mkdtemp())
     rows = []
+    hand_box = {}
     print(f"{'hand':<12} {'F x J':>6} {'object':<34} {'compile s':>9} {'evals/s':>11} "
-          f"{'x first':>8}")
+          f"{'x first':>8} {'x box':>6}")
     for hand in args.hands:
         for kind in args.objects:
             if kind == "mesh" and not args.mesh:
@@ -89,11 +113,16 @@ def main(argv=None) -> dict:
             row["case"] = f"{hand}/{kind}"
             row["time_ratio_vs_first"] = (rows[0]["evals_per_s"] / row["evals_per_s"]
                                           if rows else 1.0)
+            if kind == "box":
+                hand_box[hand] = row["evals_per_s"]
+            row["time_ratio_vs_hand_box"] = (hand_box[hand] / row["evals_per_s"]
+                                             if hand in hand_box else None)
             rows.append(row)
             print(f"{row['hand']:<12} {row['fingers']:>2} x {row['joints']:<2} "
                   f"{row['object'][:34]:<34} {row['compile_s']:9.2f} "
-                  f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f}", flush=True)
-    result = {"benchmark": "fitness-cases", "population": args.population,
+                  f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f} "
+                  f"{row['time_ratio_vs_hand_box'] or float('nan'):6.2f}", flush=True)
+    result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
               "repeats": args.repeats, "rows": rows}
     return common.finish(result, args.json or common.result_path("fitness-cases"))
 
