@@ -34,6 +34,7 @@ import sys
 import time
 import zlib
 
+from jaxgrasp.atomic import write_text
 from jaxgrasp.config import ConfigError
 
 MESH_SUFFIXES = (".obj", ".stl", ".ply")
@@ -130,12 +131,6 @@ def grasp_object(args, name: str, path: str) -> dict:
             "settings": cfg.to_dict()}
 
 
-def _atomic_json(path: str, doc) -> None:
-    with open(path + ".tmp", "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(path + ".tmp", path)
-
-
 def _read_times(out: str) -> dict:
     path = os.path.join(out, "timing.csv")
     if not os.path.exists(path):
@@ -147,9 +142,7 @@ def _read_times(out: str) -> dict:
 
 def _write_times(out: str, times: dict) -> None:
     text = "object,seconds\n" + "".join(f"{k},{v:.3f}\n" for k, v in times.items())
-    with open(os.path.join(out, "timing.csv.tmp"), "w") as f:
-        f.write(text)
-    os.replace(os.path.join(out, "timing.csv.tmp"), os.path.join(out, "timing.csv"))
+    write_text(os.path.join(out, "timing.csv"), text)
 
 
 def summary_rows(out: str, names) -> list[dict]:
@@ -173,9 +166,7 @@ def summary_rows(out: str, names) -> list[dict]:
 def write_summary(out: str, rows: list[dict]) -> None:
     lines = [",".join(SUMMARY_FIELDS)] + [
         ",".join("" if r[k] is None else str(r[k]) for k in SUMMARY_FIELDS) for r in rows]
-    with open(os.path.join(out, "summary.csv.tmp"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.replace(os.path.join(out, "summary.csv.tmp"), os.path.join(out, "summary.csv"))
+    write_text(os.path.join(out, "summary.csv"), "\n".join(lines) + "\n")
 
 
 def _task(args: dict, name: str, path: str) -> tuple[dict, float]:
@@ -239,7 +230,7 @@ def main(argv=None) -> int:
         times = _read_times(args.out)
         try:
             for name, (record, seconds) in (_ray if args.ray else _local)(args, todo):
-                _atomic_json(os.path.join(args.out, f"{name}.json"), record)
+                write_text(os.path.join(args.out, f"{name}.json"), json.dumps(record, indent=1))
                 times[name] = seconds
                 _write_times(args.out, times)
                 done += 1

@@ -1136,11 +1136,9 @@ def run_batch(search: GeneticSearch, keys: Array, *args, num_generations: int,
 # == Checkpoints ==================================================================================
 def save_state(path: str | os.PathLike, state: EvolutionState) -> None:
     """Write ``state`` to ``path`` (``.npz``) atomically: a crash never leaves a partial file."""
-    path = os.fspath(path)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **{name: np.asarray(value) for name, value in state._asdict().items()})
-    os.replace(tmp, path)
+    from jaxgrasp.atomic import write_npz
+
+    write_npz(path, **state._asdict())
 
 
 def load_state(path: str | os.PathLike) -> EvolutionState:

@@ -10,37 +10,24 @@ from __future__ import annotations
 import json
 import os
 
+from jaxgrasp.atomic import write_npz, write_text
 from jaxgrasp.config import ConfigError, RunConfig
 
 __all__ = ["load_archive", "load_checkpoint", "save_checkpoint", "summary", "write_outputs"]
-
-
-def _atomic_write(path: str, text: str):
-    with open(path + ".tmp", "w", newline="") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
 
 
 def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: float,
                     archive=None):
     """The run so far, in ``directory``: the state, the history, the configuration and (with
     ``--candidates``) the archive of distinct grasps (:func:`load_archive`)."""
-    import numpy as np
-
     from jaxgrasp.evolve import save_state
 
     os.makedirs(directory, exist_ok=True)
     save_state(os.path.join(directory, "checkpoint.npz"), state)
     if archive is not None:
-        tmp = os.path.join(directory, "archive.npz.tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, **archive._asdict())
-        os.replace(tmp, os.path.join(directory, "archive.npz"))
-    tmp = os.path.join(directory, "history.npz.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **{k: np.asarray(v) for k, v in history.items()}, wall=wall)
-    os.replace(tmp, os.path.join(directory, "history.npz"))
-    _atomic_write(os.path.join(directory, "run_config.json"), json.dumps(cfg.to_dict(), indent=2))
+        write_npz(os.path.join(directory, "archive.npz"), **archive._asdict())
+    write_npz(os.path.join(directory, "history.npz"), **history, wall=wall)
+    write_text(os.path.join(directory, "run_config.json"), json.dumps(cfg.to_dict(), indent=2))
 
 
 def load_checkpoint(directory: str):
@@ -133,11 +120,11 @@ def write_outputs(directory: str, result: dict, history: dict, problem, q, plots
     with ``candidates`` (:func:`~jaxgrasp.search.candidate_grasps`) also preview.html (needs
     plotly; without it a note says so). Returns the names of the files written."""
     os.makedirs(directory, exist_ok=True)
-    _atomic_write(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
+    write_text(os.path.join(directory, "result.json"), json.dumps(result, indent=2))
     rows = zip(history["best"], history["mean"], history["feasible_fraction"])
     lines = ["generation,best,mean,feasible_fraction"] + [
         f"{i},{','.join(f'{v:.7g}' for v in row)}" for i, row in enumerate(rows, 1)]
-    _atomic_write(os.path.join(directory, "history.csv"),  # the csv module's line ends
+    write_text(os.path.join(directory, "history.csv"),  # the csv module's line ends
                   "".join(line + "\r\n" for line in lines))
     written = ["result.json", "history.csv"]
     if plots:

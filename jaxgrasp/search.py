@@ -224,18 +224,11 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     (:func:`jaxgrasp.physics.validate_many`, a process per CPU core; ``config`` a
     ``ValidationConfig``) and ``holds``.
     """
-    from jaxgrasp.candidates import distinct_top_k
-
     problem = search.problem
-    genomes, fitness, feasible = state_members(state)
-    if archive is not None:
-        genomes = np.concatenate([archive.genomes, genomes])
-        fitness = np.concatenate([archive.fitness, fitness])
-        feasible = np.concatenate([archive.feasible, feasible])
-    chosen = distinct_top_k(genomes, fitness, feasible, k, min_distance)
+    chosen = archive_state(archive, state, k, min_distance)  # the same rule as the archive's
     out = []
-    for rank, i in enumerate(chosen):
-        genome = search.genome(jnp.asarray(genomes[i]))
+    for rank, flat in enumerate(chosen.genomes):
+        genome = search.genome(jnp.asarray(flat, jnp.float32))
         out.append({"rank": rank, "genome": genome, "report": problem.report(genome)})
     if validate and out:
         from jaxgrasp.physics import validate_many
