@@ -3,14 +3,16 @@ process and on a local Ray cluster of 1 and 2 workers, side by side in one run.
 
     python -m benchmarks.dataset_throughput --objects DIR [--hand H] [--grasps 8]
         [--population 400] [--generations 5000] [--restarts 4] [--objective paper]
-        [--workers 0 1 2] [--json FILE]
+        [--workers 0 1 2] [--warm] [--json FILE]
 
 Each setting runs ``python -m jaxgrasp.dataset`` on the same objects into a fresh folder
 (``--workers 0``: the one-machine loop in this process; ``N > 0``: ``--ray --ray-cpus N``) and
 reports the wall time, objects per second, grasps (candidates) per second and validated
 holding grasps per second, with the compile-once cost included: each setting starts from a
 fresh, empty persistent compilation cache (``JAXGRASP_CACHE_DIR``), so every setting pays for
-compiling each object's programs once, as a first data set on a new machine does.  For
+compiling each object's programs once, as a first data set on a new machine does.  ``--warm``
+adds the one-process setting again with the cache the first setting filled: the same data set
+with (almost) no compiling, so the difference is the compile time.  For
 comparison: BODex (Chen et al., "BODex: Scalable and Efficient Robotic Dexterous Grasp
 Synthesis Using Bilevel Optimization", ICRA 2025) reports about 50 grasps/s on one RTX 3090
 before its simulation filter and over 75 % simulation success.
@@ -44,6 +46,8 @@ def parse_args(argv=None):
     p.add_argument("--objective", default="paper", help="the search's objective (paper, hold, ...)")
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2],
                    help="0: one process; N: a local Ray cluster of N CPUs")
+    p.add_argument("--warm", action="store_true",
+                   help="also rerun the first setting in one process with its filled cache")
     p.add_argument("--json", metavar="FILE")
     return p.parse_args(argv)
 
@@ -79,9 +83,14 @@ def main(argv=None) -> dict:
     with tempfile.TemporaryDirectory(prefix="jaxgrasp-dataset-bench-") as tmp:
         print(f"{'mode':<14} {'workers':>7} {'objects':>7} {'grasps':>6} {'held':>5} "
               f"{'wall s':>8} {'objects/s':>9} {'held grasps/s':>13}")
-        for w in args.workers:
-            os.environ["JAXGRASP_CACHE_DIR"] = os.path.join(tmp, f"xla-{w}")  # Ray workers too
-            row = run_setting(args, w, os.path.join(tmp, f"out-{w}"))
+        settings = [(w, f"xla-{w}", f"out-{w}") for w in args.workers]
+        if args.warm:
+            settings.append((0, settings[0][1], "out-warm"))
+        for w, cache, out in settings:
+            os.environ["JAXGRASP_CACHE_DIR"] = os.path.join(tmp, cache)  # Ray workers too
+            row = run_setting(args, w, os.path.join(tmp, out))
+            if out == "out-warm":
+                row["mode"] = "warm cache"
             rows.append(row)
             print(f"{row['mode']:<14} {w:>7} {row['objects']:>7} {row['grasps']:>6} "
                   f"{row['held']:>5} {row['wall_s']:8.1f} {row['objects_per_s']:9.4f} "
