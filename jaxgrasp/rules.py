@@ -344,6 +344,9 @@ def rule_palm(ctx: GraspContext) -> jax.Array:
     planes = ctx.hand.palm_planes
     _, ends = _segments(ctx)
     exempt = ctx.hand.info.palm_exempt_links
+    known = static_value(planes)
+    if known is not None and known.shape[0] > 1:  # several solids: one batched product
+        return _palm_ok_batched(ctx, known, ends, exempt)
     links_ok = jnp.asarray(True)
     for j, e in enumerate(ends):
         skip = None
@@ -404,6 +407,30 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
         else:
             ok = ok & jnp.all(obj.segment_signed_distance_c(s, e, trim) >= need)
     return ok
+
+
+def _palm_ok_batched(ctx: GraspContext, planes: np.ndarray, ends, exempt) -> jax.Array:
+    """:func:`rule_palm` for a palm of several solids (``planes`` ``[S, K, 4]`` known while
+    tracing): every checked point against every face plane in one ``[..., P, S, K]`` product,
+    instead of a few operations on ``[..., F]`` arrays per point, solid and plane.  Padding
+    rows give ``-inf``, so they never bound a solid."""
+    f_count, j_count = ctx.hand.num_fingers, len(ends)
+    normals = planes[..., :3]
+    pad = ~normals.any(axis=-1)
+    offsets = np.where(pad, np.inf, planes[..., 3])
+    keep = [(j, f) for j in range(j_count) for f in range(f_count)
+            if f * j_count + j not in exempt]
+    pts = jnp.stack([jnp.stack([c[..., f] for c in ends[j]], -1) for j, f in keep], -2)
+    tips = jnp.stack(_tips(ctx), -1)  # [..., F, 3]
+
+    def clearance(x):  # [..., P, 3] -> [..., P, S]
+        val = jnp.einsum("...pc,skc->...psk", x, jnp.asarray(normals, x.dtype)) - offsets
+        return jnp.max(val, axis=-1)
+
+    links_ok = jnp.all(clearance(pts) >= ctx.params.palm_clearance)
+    r = jnp.asarray(ctx.hand.fingertip_radius)
+    tips_ok = jnp.all(clearance(tips) >= (r if r.ndim == 0 else r[:, None]))
+    return links_ok & tips_ok
 
 
 RULES: dict[str, Callable[[GraspContext], jax.Array]] = {

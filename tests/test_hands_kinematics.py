@@ -289,6 +289,28 @@ def test_roles_free_hand_gets_the_generic_rules():
         assert not np.all(np.asarray(without[name])) or name == "fingertip_penetration"
 
 
+def test_palm_rule_of_several_solids_is_the_rule_of_one():
+    """A palm of several solids takes the batched product; the same solid given twice must give
+    the verdicts of the one-solid, point-by-point rule, genome by genome."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    twice = hand._replace(palm_planes=np.concatenate([hand.palm_planes] * 2))
+    box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 4.0))
+    lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
+    q = jnp.asarray(lo + np.random.default_rng(0).random((4000, *lo.shape)) * (hi - lo),
+                    jnp.float32)
+
+    def palm(h):
+        return jax.jit(jax.vmap(lambda g: fit.feasibility(fit.make_context(h, g, box),
+                                                          ["palm"])[0]))(q)
+
+    one, two = np.asarray(palm(hand)), np.asarray(palm(twice))
+    assert 0.01 < one.mean() < 0.99  # both verdicts occur (about 3 % fail here)
+    np.testing.assert_array_equal(two, one)
+
+
 def test_palm_rule_reads_the_declared_palm():
     from jaxgrasp import fitness as fit
     from jaxgrasp.objects import Box
