@@ -3,7 +3,7 @@ side in one process, with the ratio to the Salisbury hand on the paper's box.
 
     python -m benchmarks.fitness_cases [--population 4000] [--hands salisbury shadow PATH.xml]
         [--objects box sphere cylinder capsule ellipsoid mesh] [--mesh PATH]
-        [--mesh-subdivide N] [--json FILE]
+        [--mesh-subdivide N] [--per-rule] [--json FILE]
 
 Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.run --hand H
 --object K``: the paper's objective, every default rule, the object placed where the hand
@@ -14,7 +14,9 @@ the first case (the Salisbury hand on the box) and to the same hand on the box. 
 targets: a Shadow-hand evaluation at most 3x a Salisbury one, every object within 3x of the
 box.  ``--mesh-subdivide N`` splits every face of ``--mesh`` into four, ``N`` times
 (``trimesh``'s midpoint subdivision: the same surface with 4^N times the faces), for a mesh of
-a few thousand faces.
+a few thousand faces.  ``--per-rule`` adds, per case, the fitness with no feasibility rule
+and with each rule alone (rows ``rules=none`` and ``rules=NAME``): where an evaluation's time
+goes.
 
 Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewhere).
 """
@@ -52,18 +54,23 @@ def parse_args(argv=None):
     p.add_argument("--mesh", metavar="PATH", help="the mesh file of the 'mesh' case (metres)")
     p.add_argument("--mesh-subdivide", type=int, default=0, metavar="N",
                    help="subdivide the mesh N times (4^N times the faces)")
+    p.add_argument("--per-rule", action="store_true",
+                   help="also time the fitness without rules and with each rule alone")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 
 
-def measure(flags: dict, population: int, repeats: int, seed: int) -> dict:
-    """One case: the CLI's problem of ``flags``, its population fitness timed."""
+def measure(flags: dict, population: int, repeats: int, seed: int, rules=None) -> dict:
+    """One case: the CLI's problem of ``flags`` (with ``rules``, a tuple: only those rules),
+    its population fitness timed."""
     import jax
     import jax.numpy as jnp
 
     cfg = common.grasp_config(**flags)
     _, problem, obj, _ = common.grasp_setup(cfg)
+    if rules is not None:
+        problem = problem.replace(rules=rules)
     lo, hi = np.asarray(problem.lower), np.asarray(problem.upper)
     q = jnp.asarray((lo + np.random.default_rng(seed).random((population, *lo.shape))
                      * (hi - lo)).astype(np.float32))
@@ -94,6 +101,13 @@ def subdivided(path: str, times: int, folder: str) -> str:
     return out
 
 
+def show(row: dict) -> None:
+    print(f"{row['hand']:<12} {row['fingers']:>2} x {row['joints']:<2} "
+          f"{row['object'][:34]:<34} {row['compile_s']:9.2f} "
+          f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f} "
+          f"{row['time_ratio_vs_hand_box'] or float('nan'):6.2f}", flush=True)
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     if args.mesh and args.mesh_subdivide > 0:
@@ -118,10 +132,20 @@ def main(argv=None) -> dict:
             row["time_ratio_vs_hand_box"] = (hand_box[hand] / row["evals_per_s"]
                                              if hand in hand_box else None)
             rows.append(row)
-            print(f"{row['hand']:<12} {row['fingers']:>2} x {row['joints']:<2} "
-                  f"{row['object'][:34]:<34} {row['compile_s']:9.2f} "
-                  f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f} "
-                  f"{row['time_ratio_vs_hand_box'] or float('nan'):6.2f}", flush=True)
+            show(row)
+            if args.per_rule:
+                from jaxgrasp.rules import DEFAULT_RULES
+
+                for rule in ("none", *DEFAULT_RULES):
+                    sub = measure(flags, args.population, args.repeats, args.seed,
+                                  rules=() if rule == "none" else (rule,))
+                    sub["case"] = f"{hand}/{kind}/rules={rule}"
+                    sub["object"] = f"rules={rule}"
+                    sub["time_ratio_vs_first"] = rows[0]["evals_per_s"] / sub["evals_per_s"]
+                    sub["time_ratio_vs_hand_box"] = (hand_box[hand] / sub["evals_per_s"]
+                                                     if hand in hand_box else None)
+                    rows.append(sub)
+                    show(sub)
     result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
               "repeats": args.repeats, "rows": rows}
     return common.finish(result, args.json or common.result_path("fitness-cases"))

@@ -263,7 +263,12 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     s_all, e_all = flat(starts), flat(ends)
     tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
     col = lambda u: (u % j) * f_count + u // j
-    take = lambda v, idx: tuple(x[..., idx] for x in v)
+    def take(v, idx):  # v[..., idx] per component, as a product with a 0/1 matrix
+        pick = np.zeros((v[0].shape[-1], len(idx)), np.float32)
+        pick[idx, np.arange(len(idx))] = 1.0
+        return tuple(jnp.matmul(x, jnp.asarray(pick, x.dtype),
+                                precision=jax.lax.Precision.HIGHEST) for x in v)
+
     ok = jnp.asarray(True)
     if seg:
         a = np.array([col(u) for u, _ in seg])

@@ -311,6 +311,30 @@ def test_palm_rule_of_several_solids_is_the_rule_of_one():
     np.testing.assert_array_equal(two, one)
 
 
+def test_link_collision_gathered_is_the_unrolled_rule(monkeypatch):
+    """Above ``_UNROLLED_PAIRS`` checked pairs the self-collision rule gathers its pairs into
+    arrays (a five-finger hand); both forms give the same verdict, genome by genome."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 4.0))
+    lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
+    q = jnp.asarray(lo + np.random.default_rng(1).random((4000, *lo.shape)) * (hi - lo),
+                    jnp.float32)
+
+    def links():
+        return np.asarray(jax.jit(jax.vmap(lambda g: fit.feasibility(
+            fit.make_context(hand, g, box), ["link_collision"])[0]))(q))
+
+    unrolled = links()
+    monkeypatch.setattr(rules, "_UNROLLED_PAIRS", 0)
+    gathered = links()
+    assert 0.05 < unrolled.mean() < 0.95  # both verdicts occur
+    np.testing.assert_array_equal(gathered, unrolled)
+
+
 def test_palm_rule_reads_the_declared_palm():
     from jaxgrasp import fitness as fit
     from jaxgrasp.objects import Box
