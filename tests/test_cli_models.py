@@ -12,6 +12,7 @@ from jaxgrasp import run as cli
 SHARED = os.environ.get("JAXGRASP_SHARED", "/work/shared")
 ALLEGRO = os.path.join(SHARED, "hands", "allegro_right", "right_hand.xml")
 RANDOM_OBJ = os.path.join(SHARED, "objects", "random", "005.obj")
+LEMON = os.path.join(SHARED, "objects", "household", "lemon.obj")
 TINY = ["--population", "16", "--generations", "4", "--chunk", "4", "--no-progress",
         "--no-plots", "--compile-threads", "0"]
 
@@ -103,3 +104,26 @@ def test_model_hands_run(hand, tmp_path):
     assert r["object"]["size"] == [1.0, 1.0, 1.0]
     np.testing.assert_allclose(np.asarray(r["object_in_root_body"]["position"]),
                                np.asarray(r["object"]["position"]) * 0.0254, rtol=1e-9)
+
+
+@pytest.mark.parametrize("args", [
+    pytest.param(["--hand", ALLEGRO, "--object", "mesh", "--mesh", LEMON],
+                 marks=pytest.mark.skipif(not (os.path.exists(ALLEGRO) and os.path.exists(LEMON)),
+                                          reason="needs ../shared/hands and ../shared/objects"),
+                 id="allegro-mesh"),
+    pytest.param(["--hand", "shadow", "--object", "cylinder", "--radius", "0.75", "--height",
+                  "3"], marks=pytest.mark.slow, id="shadow-cylinder"),
+])
+def test_a_model_hand_grasps_validates_and_pictures_another_object(args, tmp_path):
+    """A model hand with an object other than a box, from the CLI: the grasp, its three-view
+    picture and its hold-test verdict (in MuJoCo, the object as its own geoms)."""
+    out = tmp_path / "out"
+    flags = [f for f in TINY if f != "--no-plots"]
+    assert cli.main([*args, *flags, "--validate", "--out", str(out)]) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert r["object"]["type"] == args[3] and r["object"]["unit"] == "inch"
+    assert np.isfinite(r["fitness"]) and r["hand"]["model_file"]
+    v = r["validation"]
+    assert isinstance(v["success"], bool) and len(v["directions"]) == 6
+    assert np.isfinite(v["max_penetration"])
+    assert (out / "grasp.png").stat().st_size > 10_000
