@@ -247,7 +247,10 @@ _UNROLLED_PAIRS = 64
 
 def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip):
     """:func:`rule_link_collision` for many pairs: every pair's operands gathered into
-    ``[P]`` arrays (static indices), one vectorised distance per kind of pair."""
+    ``[P]`` arrays, one vectorised distance per kind of pair.  The gathers are products with
+    0/1 matrices of the static indices (exact, and on a CPU faster than an XLA gather); a
+    non-finite coordinate then spreads to every pair, which fails the rule as that pair alone
+    would."""
     rl = np.broadcast_to(np.asarray(static_value(hand.link_radius)
                                     if static_value(hand.link_radius) is not None
                                     else hand.link_radius), hand.lower.shape)
@@ -263,7 +266,8 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     s_all, e_all = flat(starts), flat(ends)
     tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
     col = lambda u: (u % j) * f_count + u // j
-    def take(v, idx):  # v[..., idx] per component, as a product with a 0/1 matrix
+
+    def take(v, idx):  # v[..., idx] per component
         pick = np.zeros((v[0].shape[-1], len(idx)), np.float32)
         pick[idx, np.arange(len(idx))] = 1.0
         return tuple(jnp.matmul(x, jnp.asarray(pick, x.dtype),
