@@ -153,13 +153,14 @@ def package_versions() -> dict:
     return out
 
 
-def finish(result: dict, path: str | None) -> dict:
+def finish(result: dict, path: str | None, quiet: bool = False) -> dict:
     """``result`` with the machine and package versions added, written as JSON to ``path``
-    (when given)."""
+    (when given; ``quiet``: without saying so)."""
     result.update(machine=machine_info(), versions=package_versions())
     if path:
         write_json(path, result)
-        print(f"wrote {path}")
+        if not quiet:
+            print(f"wrote {path}")
     return result
 
 

@@ -114,6 +114,9 @@ def main(argv=None) -> dict:
         args.mesh = subdivided(args.mesh, args.mesh_subdivide, tempfile.mkdtemp())
     rows = []
     hand_box = {}
+    path = args.json or common.result_path("fitness-cases")
+    result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
+              "repeats": args.repeats, "rows": rows}
     print(f"{'hand':<12} {'F x J':>6} {'object':<34} {'compile s':>9} {'evals/s':>11} "
           f"{'x first':>8} {'x box':>6}")
     for hand in args.hands:
@@ -133,6 +136,7 @@ def main(argv=None) -> dict:
                                              if hand in hand_box else None)
             rows.append(row)
             show(row)
+            common.finish(result, path, quiet=True)  # each row kept if the run is cut short
             if args.per_rule:
                 from jaxgrasp.rules import DEFAULT_RULES
 
@@ -146,9 +150,7 @@ def main(argv=None) -> dict:
                                                      if hand in hand_box else None)
                     rows.append(sub)
                     show(sub)
-    result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
-              "repeats": args.repeats, "rows": rows}
-    return common.finish(result, args.json or common.result_path("fitness-cases"))
+    return common.finish(result, path)
 
 
 if __name__ == "__main__":
