@@ -38,6 +38,14 @@ def grasp_setup(cfg=None, **build_kw):
     return cfg, problem, box, search
 
 
+def search_evaluations(config, generations: int) -> int:
+    """Fitness evaluations of a search (``config``: its ``GAConfig``) of ``generations``: the
+    initial population's ``1 + init_rounds`` rounds, then two offspring sets of the non-elites
+    each generation."""
+    return (config.population_size * (1 + config.init_rounds)
+            + generations * 2 * (config.population_size - config.num_elites))
+
+
 # -- result files ------------------------------------------------------------------------------
 _VENDOR_WORDS = {"nvidia", "tesla", "geforce", "quadro", "amd", "radeon", "instinct"}
 

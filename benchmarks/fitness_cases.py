@@ -3,7 +3,7 @@ side in one process, with the ratio to the Salisbury hand on the paper's box.
 
     python -m benchmarks.fitness_cases [--population 4000] [--hands salisbury shadow PATH.xml]
         [--objects box sphere cylinder capsule ellipsoid mesh] [--mesh PATH]
-        [--mesh-subdivide N] [--per-rule] [--json FILE]
+        [--mesh-subdivide N] [--per-rule] [--search-generations G] [--json FILE]
 
 Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.run --hand H
 --object K``: the paper's objective, every default rule, the object placed where the hand
@@ -16,7 +16,10 @@ box.  ``--mesh-subdivide N`` splits every face of ``--mesh`` into four, ``N`` ti
 (``trimesh``'s midpoint subdivision: the same surface with 4^N times the faces), for a mesh of
 a few thousand faces.  ``--per-rule`` adds, per case, the fitness with no feasibility rule
 and with each rule alone (rows ``rules=none`` and ``rules=NAME``): where an evaluation's time
-goes.
+goes.  ``--search-generations G`` adds, per case, the whole search: the CLI's search
+(population 400, selection, crossover, mutation and fitness) run for ``G`` generations, timed
+per evaluation (columns ``search evals/s`` and ``search x first``), the measure of the hand
+issue's target (a Shadow-hand search per evaluation within 3x of a Salisbury one).
 
 Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewhere).
 """
@@ -57,6 +60,8 @@ def parse_args(argv=None):
     p.add_argument("--per-rule", action="store_true",
                    help="also time the fitness without rules and with each rule alone")
     p.add_argument("--json", metavar="FILE")
+    p.add_argument("--search-generations", type=int, default=0, metavar="G",
+                   help="also time the whole search of G generations per case (0: off)")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 
@@ -88,6 +93,26 @@ def measure(flags: dict, population: int, repeats: int, seed: int, rules=None) -
             "feasible_fraction": float(np.mean(np.asarray(feasible)))}
 
 
+def measure_search(flags: dict, generations: int, repeats: int, seed: int) -> dict:
+    """The CLI's whole search of ``flags`` for ``generations`` generations, timed per
+    evaluation (the population's initial rounds plus two offspring sets a generation, elites
+    not re-evaluated: :func:`benchmarks.common.search_evaluations`)."""
+    import jax
+
+    cfg = common.grasp_config(**flags, search=dict(generations=generations))
+    _, _, obj, search = common.grasp_setup(cfg)
+    key = jax.random.key(seed)
+    t0 = time.perf_counter()
+    compiled = jax.jit(lambda k, o: search.run(k, generations, o)).lower(key, obj).compile()
+    compile_s = time.perf_counter() - t0
+    res = common.time_repeats(lambda: jax.block_until_ready(compiled(key, obj)), repeats, 60.0)
+    evals = common.search_evaluations(search.config, generations)
+    return {"search_generations": generations, "search_population": search.config.population_size,
+            "search_compile_s": compile_s, "search_median_s": res["median_s"],
+            "search_times_s": res["times"], "search_evaluations": evals,
+            "search_evals_per_s": evals / res["median_s"]}
+
+
 def subdivided(path: str, times: int, folder: str) -> str:
     """``path`` with each face split into four ``times`` times, written as OBJ into ``folder``."""
     import trimesh
@@ -102,10 +127,12 @@ def subdivided(path: str, times: int, folder: str) -> str:
 
 
 def show(row: dict) -> None:
+    search = (f" {row['search_evals_per_s']:14.3g} {row['search_ratio_vs_first']:14.2f}"
+              if "search_evals_per_s" in row else "")
     print(f"{row['hand']:<12} {row['fingers']:>2} x {row['joints']:<2} "
           f"{row['object'][:34]:<34} {row['compile_s']:9.2f} "
           f"{row['evals_per_s']:11.3g} {row['time_ratio_vs_first']:8.2f} "
-          f"{row['time_ratio_vs_hand_box'] or float('nan'):6.2f}", flush=True)
+          f"{row['time_ratio_vs_hand_box'] or float('nan'):6.2f}{search}", flush=True)
 
 
 def main(argv=None) -> dict:
@@ -118,7 +145,8 @@ def main(argv=None) -> dict:
     result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
               "repeats": args.repeats, "rows": rows}
     print(f"{'hand':<12} {'F x J':>6} {'object':<34} {'compile s':>9} {'evals/s':>11} "
-          f"{'x first':>8} {'x box':>6}")
+          f"{'x first':>8} {'x box':>6}"
+          + (f" {'search evals/s':>14} {'search x first':>14}" if args.search_generations else ""))
     for hand in args.hands:
         for kind in args.objects:
             if kind == "mesh" and not args.mesh:
@@ -134,6 +162,11 @@ def main(argv=None) -> dict:
                 hand_box[hand] = row["evals_per_s"]
             row["time_ratio_vs_hand_box"] = (hand_box[hand] / row["evals_per_s"]
                                              if hand in hand_box else None)
+            if args.search_generations:
+                row.update(measure_search(flags, args.search_generations, args.repeats,
+                                          args.seed))
+                row["search_ratio_vs_first"] = (rows[0]["search_evals_per_s"]
+                                                / row["search_evals_per_s"] if rows else 1.0)
             rows.append(row)
             show(row)
             common.finish(result, path, quiet=True)  # each row kept if the run is cut short

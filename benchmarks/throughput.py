@@ -129,11 +129,6 @@ def _ga_config(cfg, search):
                     init_rounds=search.config.init_rounds)
 
 
-def _evals_per_run(ga, generations):
-    return ga.population_size * (1 + ga.init_rounds) + generations * 2 * (
-        ga.population_size - ga.num_elites)
-
-
 def equality_check(problem, box, pb, extra_genomes=None, n_random=2000, seed=123):
     """NumPy fitness vs jaxgrasp's on random genomes (+ hand-picked + ``extra_genomes``)."""
     import jax
@@ -235,7 +230,7 @@ def case_paper(args, rec, cfg, problem, box, search, pb, ga, equality):
     g = args.paper_generations
     key = jax.random.key(args.seed)
     size = f"B=1 N={ga.population_size}"
-    evals = _evals_per_run(ga, g)
+    evals = common.search_evaluations(ga, g)
     with common.PeakRSS() as mem:
         compiled, compile_s = _compile(lambda k, b: search.run(k, g, b), key, box)
         res = common.time_repeats(lambda: jax.block_until_ready(compiled(key, box)),
@@ -386,7 +381,7 @@ def case_batch(args, rec, problem, box, search, pb, ga):
     for b in args.batch:
         keys = jax.random.split(jax.random.key(args.seed), b)
         size = f"B={b} N={ga.population_size}"
-        evals = b * _evals_per_run(ga, g)
+        evals = b * common.search_evaluations(ga, g)
         with common.PeakRSS() as mem:
             call = lambda k=keys: jax.block_until_ready(
                 run_batch(search, k, box, num_generations=g, in_axes=None).best_fitness)
@@ -396,7 +391,7 @@ def case_batch(args, rec, problem, box, search, pb, ga):
             res = common.time_repeats(call, args.repeats, args.case_budget)
         compile_s = max(first_s - res["median_s"], 0.0)
         eps = evals / res["median_s"]
-        t5000 = b * _evals_per_run(ga, PAPER_GENERATIONS) / eps
+        t5000 = b * common.search_evaluations(ga, PAPER_GENERATIONS) / eps
         row = rec.add(case="batch", impl="jaxgrasp", size_label=size, batch=b, generations=g,
                       compile_s=compile_s, first_run_s=res["first_s"], wall_s=res["median_s"],
                       times_s=res["times"], evaluations=evals, evals_per_s=eps,
