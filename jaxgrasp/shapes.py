@@ -66,12 +66,12 @@ BAND_NODES = 16
 #: Polar directions (trapezoid rule) and radial Gauss-Legendre nodes of the ellipsoid area.
 ELLIPSOID_DIRECTIONS = 16
 ELLIPSOID_NODES = 8
-_BISECTIONS = 12                # ellipsoid area: boundary-angle bisection steps
+_BISECTIONS = 6                 # ellipsoid area: boundary-angle bisection steps
 _ROOT_GEOMETRIC = 7             # ellipsoid closest point: geometric bisections of the bracket,
-_ROOT_NEWTON = 4                # then Newton steps on F^(-1/2) from its lower end
+_ROOT_NEWTON = 3                # then Newton steps on F^(-1/2) from its lower end
 _SHADOW_GEOMETRIC = 4           # the same for a segment's shadow ellipse (2-D)
 _SHADOW_NEWTON = 3
-_GOLDEN = 24                    # golden-section steps of a segment's smallest signed distance
+_GOLDEN = 18                    # golden-section steps (as the box: 0.618^18 = 1.7e-4 of the length)
 _TINY = 1e-30
 
 _GL_X, _GL_W = (np.asarray(v, np.float64) for v in np.polynomial.legendre.leggauss(BAND_NODES))
@@ -450,9 +450,9 @@ class _Primitive:
         """Smallest signed distance (in) of segments ``a -> b`` (hand frame, component form) to
         the shape; ``end_trim`` (in) shortens each segment at ``b``.  Exact for a sphere and a
         capsule; golden-section search of the (convex) signed distance along the segment for
-        a cylinder (parameter error ``0.618^24`` of the length); an ellipsoid's is exact where
-        the segment stays outside (:func:`ellipsoid_segment_nearest`), the golden-section
-        search over the part inside it where it enters."""
+        a cylinder (parameter error ``0.618^18 = 1.7e-4`` of the length, as the box's); an
+        ellipsoid's is exact where the segment stays outside (:func:`ellipsoid_segment_nearest`),
+        the golden-section search over the part inside it where it enters."""
         la, lb = self._local_segment(a, b, end_trim)
         return self._segment_sdf(la, lb)
 
