@@ -155,6 +155,9 @@ class HandInfo:
             self-collision rule skips (bodies the model never lets collide).
         palm_exempt_links: flat links ``u = f J + j`` whose end the palm rule does not check
             (their bodies the model never lets collide with the palm).
+        unreachable_pairs: ``(kind, i, k)`` self-collision pairs that no genome in
+            ``[lower, upper]`` can bring together (:func:`jaxgrasp.reach.unreachable_pairs`,
+            valid for the limits it was computed for); the self-collision rule skips them.
     """
 
     name: str = "custom"
@@ -167,6 +170,7 @@ class HandInfo:
     model_unit: float = 1.0
     excluded_links: tuple[tuple[int, int], ...] = ()
     palm_exempt_links: tuple[int, ...] = ()
+    unreachable_pairs: tuple[tuple[str, int, int], ...] = ()
 
 
 #: ``palm_planes`` of a palm that is the half-space ``z <= 0`` of the hand frame.

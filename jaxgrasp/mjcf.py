@@ -527,7 +527,20 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
     if overlap:
         info = dataclasses.replace(info, excluded_links=tuple(sorted(set(excluded) | overlap)))
         hand = hand._replace(info=info)
-    return hand
+    return hand._replace(info=dataclasses.replace(info,
+                                                  unreachable_pairs=_unreachable(hand)))
+
+
+def _unreachable(hand: Hand) -> tuple[tuple[str, int, int], ...]:
+    """The checked self-collision pairs no in-range genome brings together
+    (:func:`jaxgrasp.reach.unreachable_pairs`): a model hand has many pairs of far-apart
+    bodies, and each checked pair costs every fitness evaluation."""
+    from jaxgrasp.reach import unreachable_pairs
+    from jaxgrasp.rules import collision_pairs, static_link_lengths
+
+    f, j = hand.lower.shape
+    pairs = collision_pairs(f, j, static_link_lengths(hand), frozenset(hand.info.excluded_links))
+    return unreachable_pairs(hand, *pairs)
 
 
 def _open_pose_overlaps(hand: Hand) -> set[tuple[int, int]]:

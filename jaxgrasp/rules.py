@@ -156,7 +156,8 @@ def static_link_lengths(hand: Hand):
     return np.linalg.norm(np.concatenate([off[:, 1:], tip[:, None]], axis=1), axis=-1)
 
 
-def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()):
+def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=(),
+                    unreachable=()):
     """Static index pairs (Python ints) checked by :func:`rule_link_collision`.
 
     Link ``u = f J + j``.  Segment pairs: links of different fingers, and non-adjacent
@@ -166,7 +167,9 @@ def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()
     a point at the proximal joint, or padding joints) are merged into the next link of their
     finger, which starts at the same point, and skipped (the links on either side of one
     count as adjacent).  Tip pairs: fingertip ``f`` vs the
-    links of the other fingers, and fingertip pairs.
+    links of the other fingers, and fingertip pairs.  The ``unreachable`` pairs
+    ``(kind, i, k)`` (a hand's ``info.unreachable_pairs``: kind ``"link"``, ``"tip_link"`` or
+    ``"tip_tip"``, the pair of that list) are dropped: no in-range genome brings them together.
     """
     n = num_fingers * num_joints
     keep = [True] * n
@@ -183,14 +186,16 @@ def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()
             fu, fv = u // num_joints, v // num_joints
             if not (keep[u] and keep[v]) or (fu == fv and abs(rank[u] - rank[v]) <= 1):
                 continue
-            if (u, v) in excluded:
+            if (u, v) in excluded or ("link", u, v) in unreachable:
                 continue
             seg.append((u, v))
     last = lambda f: f * num_joints + num_joints - 1  # noqa: E731
     tip_seg = [(f, v) for f in range(num_fingers) for v in range(n)
                if keep[v] and v // num_joints != f
-               and (min(last(f), v), max(last(f), v)) not in excluded]
-    tip_tip = [(a, b) for a in range(num_fingers) for b in range(a + 1, num_fingers)]
+               and (min(last(f), v), max(last(f), v)) not in excluded
+               and ("tip_link", f, v) not in unreachable]
+    tip_tip = [(a, b) for a in range(num_fingers) for b in range(a + 1, num_fingers)
+               if ("tip_tip", a, b) not in unreachable]
     return seg, tip_seg, tip_tip
 
 
@@ -202,15 +207,17 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     adjacent links of one finger are skipped, non-adjacent ones of the same finger are
     checked), when a fingertip sphere overlaps a link of another finger, or two fingertip
     spheres overlap; pairs of bodies the hand's model never lets collide
-    (``info.excluded_links``) are skipped.  Zero-length links are merged into the next link (see
-    :func:`collision_pairs`); for the Salisbury hand this leaves 12 link pairs, 12 tip-link
-    pairs and 3 tip pairs.
+    (``info.excluded_links``) are skipped, and so are the pairs no in-range genome brings
+    together (``info.unreachable_pairs``, computed when a model is loaded).  Zero-length links
+    are merged into the next link (see :func:`collision_pairs`); for the Salisbury hand this
+    leaves 12 link pairs, 12 tip-link pairs and 3 tip pairs.
     """
     hand = ctx.hand
     starts, ends = _segments(ctx)
     f, j = hand.num_fingers, len(starts)
     seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand),
-                                            frozenset(hand.info.excluded_links))
+                                            frozenset(hand.info.excluded_links),
+                                            frozenset(hand.info.unreachable_pairs))
     t = _tips(ctx)
     if len(seg) + len(tip_seg) + len(tip_tip) > _UNROLLED_PAIRS:
         return _link_collision_gathered(hand, starts, ends, t, j, seg, tip_seg, tip_tip)

@@ -1,6 +1,7 @@
 """Hands read from MJCF (jaxgrasp.mjcf): loading, kinematics against MuJoCo, couplings,
 fingertip choice, bad input, the reach centre, and the fitness of an N-finger hand."""
 
+import dataclasses
 import functools
 import math
 import os
@@ -18,7 +19,7 @@ import jaxgrasp  # noqa: E402
 from jaxgrasp import mjcf  # noqa: E402
 from jaxgrasp.fitness import default_params  # noqa: E402
 from jaxgrasp.hands import get_hand, shadow_gym_model_path, shadow_model_path  # noqa: E402
-from jaxgrasp.kinematics import forward_kinematics  # noqa: E402
+from jaxgrasp.kinematics import apply_couplings, forward_kinematics  # noqa: E402
 from jaxgrasp.units import METRES_PER_INCH  # noqa: E402
 
 FK = jax.jit(jax.vmap(forward_kinematics, in_axes=(None, 0)))
@@ -451,3 +452,117 @@ def test_root_override():
                                np.linalg.norm(tips0[0] - tips0[1]), rtol=1e-5)
     with pytest.raises(ValueError, match="at least two fingertips"):
         mjcf.from_mjcf(path, root="f1_prox")
+
+
+# ----------------------------------------------------------------------------- unreachable pairs
+def _pair_distances(hand, q, pairs):
+    """``[N, P]`` distances (float64, from the JAX kinematics) of the ``(kind, i, k)`` pairs of
+    :func:`jaxgrasp.reach.unreachable_pairs` for genomes ``q [N, F, J]``, and their radii sums."""
+    from jaxgrasp.hands import fingertip_radii, link_radii
+
+    j = hand.lower.shape[1]
+    kin = FK(hand, jnp.asarray(q, jnp.float32))
+    s, e, t = (np.asarray(x, np.float64) for x in (kin.segment_starts, kin.segment_ends,
+                                                  kin.fingertips))
+    lr, rt = np.asarray(link_radii(hand), np.float64), np.asarray(fingertip_radii(hand))
+    out, need = [], []
+    for kind, a, b in pairs:
+        (fb, jb) = divmod(b, j) if kind != "tip_tip" else (b, None)
+        if kind == "link":
+            fa, ja = divmod(a, j)
+            d = np.sqrt(np.asarray(jaxgrasp.geometry.segment_distance2(
+                s[:, fa, ja], e[:, fa, ja], s[:, fb, jb], e[:, fb, jb])))
+            need.append(lr[fa, ja] + lr[fb, jb])
+        elif kind == "tip_link":
+            d = np.sqrt(np.asarray(jaxgrasp.geometry.point_segment_distance2(
+                t[:, a], s[:, fb, jb], e[:, fb, jb])))
+            need.append(rt[a] + lr[fb, jb])
+        else:
+            d = np.linalg.norm(t[:, a] - t[:, b], axis=-1)
+            need.append(rt[a] + rt[b])
+        out.append(d)
+    return np.stack(out, axis=1), np.array(need)
+
+
+def _box_genomes(hand, n, seed):
+    """``n`` genomes in the joint box: uniform, and as many with each entry at its lower
+    limit, its upper limit or uniform (one in three each: the box's faces and corners)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(hand.lower, float), np.asarray(hand.upper, float)
+    uniform = lo + (hi - lo) * rng.random((n,) + lo.shape)
+    pick = rng.integers(0, 3, (n,) + lo.shape)
+    faces = np.where(pick == 0, lo, np.where(pick == 1, hi, uniform[::-1]))
+    return np.concatenate([uniform, faces])
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro", "coupled", "shadow_tendon"])
+def test_unreachable_pairs_never_meet(name):
+    """Every pair :func:`jaxgrasp.reach.unreachable_pairs` drops stays apart (beyond its radii
+    sum) on a dense sampling of the joint box, faces and corners included, in the JAX
+    kinematics; the NumPy chain of the bound is that kinematics."""
+    from jaxgrasp import reach
+
+    hand, _ = load(name)
+    pairs = hand.info.unreachable_pairs
+    q = _box_genomes(hand, 20000, seed=11)
+    kin = FK(hand, jnp.asarray(q[:64], jnp.float32))
+    a = reach._arrays(hand)
+    for f in range(hand.num_fingers):
+        theta = np.asarray(jax.vmap(lambda g: apply_couplings(hand, g))(
+            jnp.asarray(q[:64], jnp.float32)))[:, f]
+        pts = reach.chain_points(a, f, theta.astype(np.float64))
+        np.testing.assert_allclose(pts[:, :-1], kin.joint_positions[:, f], atol=1e-4)
+        np.testing.assert_allclose(pts[:, -1], kin.fingertips[:, f], atol=1e-4)
+    if not pairs:
+        return
+    d, need = _pair_distances(hand, q, pairs)
+    gap = d.min(axis=0) - need
+    assert np.all(gap > 0), [p for p, g in zip(pairs, gap, strict=True) if g <= 0]
+
+
+@pytest.mark.parametrize("name", ["shadow", "allegro", "shadow_tendon"])
+def test_unreachable_pairs_keep_the_verdict(name):
+    """The self-collision rule without the unreachable pairs gives the verdict of the rule
+    with every pair, genome by genome: random genomes (many of which collide), and for every
+    dropped pair the genomes of a dense sampling that bring it closest."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+
+    hand, _ = load(name)
+    full = hand._replace(info=dataclasses.replace(hand.info, unreachable_pairs=()))
+    pairs = hand.info.unreachable_pairs
+    assert pairs
+    dense = _box_genomes(hand, 20000, seed=12)
+    d, _ = _pair_distances(hand, dense, pairs)
+    closest = dense[np.argsort(d, axis=0)[:20].ravel()]
+    q = np.concatenate([_random_q(hand, 4000, seed=13), closest])
+    box = jaxgrasp.Box(size=(0.5, 0.5, 0.5), position=(0.0, 0.0, -30.0))
+    params = default_params(hand)
+
+    def verdicts(h):
+        return np.asarray(jax.jit(jax.vmap(lambda g: rules.rule_link_collision(
+            fit.make_context(h, g, box, params))))(jnp.asarray(q, jnp.float32)))
+
+    pruned, every = verdicts(hand), verdicts(full)
+    assert 0.05 < every.mean() < 0.95  # both verdicts occur
+    np.testing.assert_array_equal(pruned, every)
+
+
+def test_unreachable_pairs_shadow_count():
+    """The Shadow hand's self-collision rule checks fewer pairs; the Salisbury hand (built in
+    code) keeps all of its pairs."""
+    from jaxgrasp import rules
+    from jaxgrasp.hands import salisbury_hand
+
+    hand, _ = load("shadow")
+    f, j = hand.lower.shape
+    args = (f, j, rules.static_link_lengths(hand), frozenset(hand.info.excluded_links))
+    before = [len(p) for p in rules.collision_pairs(*args)]
+    after = [len(p) for p in rules.collision_pairs(*args,
+                                                   frozenset(hand.info.unreachable_pairs))]
+    assert before == [109, 64, 10]  # 183 pairs
+    assert after == [87, 62, 10]  # 159 pairs remain: 24 dropped
+    sal = salisbury_hand()
+    assert sal.info.unreachable_pairs == ()
+    assert [len(p) for p in rules.collision_pairs(3, 3, rules.static_link_lengths(sal))] == [
+        12, 12, 3]
