@@ -536,10 +536,11 @@ def _unreachable(hand: Hand) -> tuple[tuple[str, int, int], ...]:
     (:func:`jaxgrasp.reach.unreachable_pairs`): a model hand has many pairs of far-apart
     bodies, and each checked pair costs every fitness evaluation."""
     from jaxgrasp.reach import unreachable_pairs
-    from jaxgrasp.rules import collision_pairs, static_link_lengths
+    from jaxgrasp.rules import collision_pairs, covered_tips, static_link_lengths
 
     f, j = hand.lower.shape
-    pairs = collision_pairs(f, j, static_link_lengths(hand), frozenset(hand.info.excluded_links))
+    pairs = collision_pairs(f, j, static_link_lengths(hand), frozenset(hand.info.excluded_links),
+                            covered=covered_tips(hand))
     return unreachable_pairs(hand, *pairs)
 
 

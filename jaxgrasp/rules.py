@@ -41,6 +41,7 @@ __all__ = [
     "rule_palm",
     "layout_roles",
     "collision_pairs",
+    "covered_tips",
     "RULES",
     "DEFAULT_RULES",
     "feasibility",
@@ -157,7 +158,7 @@ def static_link_lengths(hand: Hand):
 
 
 def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=(),
-                    unreachable=()):
+                    unreachable=(), covered=()):
     """Static index pairs (Python ints) checked by :func:`rule_link_collision`.
 
     Link ``u = f J + j``.  Segment pairs: links of different fingers, and non-adjacent
@@ -170,6 +171,9 @@ def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()
     links of the other fingers, and fingertip pairs.  The ``unreachable`` pairs
     ``(kind, i, k)`` (a hand's ``info.unreachable_pairs``: kind ``"link"``, ``"tip_link"`` or
     ``"tip_tip"``, the pair of that list) are dropped: no in-range genome brings them together.
+    A fingertip of the ``covered`` fingers (its sphere inside its finger's last capsule, which
+    ends at the fingertip centre: :func:`covered_tips`) adds nothing to its last link's
+    checks, so its pairs that a checked or unreachable pair of that link implies are dropped.
     """
     n = num_fingers * num_joints
     keep = [True] * n
@@ -190,13 +194,33 @@ def collision_pairs(num_fingers: int, num_joints: int, lengths=None, excluded=()
                 continue
             seg.append((u, v))
     last = lambda f: f * num_joints + num_joints - 1  # noqa: E731
+    pair = lambda u, v: (min(u, v), max(u, v))  # noqa: E731
+    # link pairs whose verdict is settled: checked, or never within reach
+    settled = set(seg) | {(u, v) for kind, u, v in unreachable if kind == "link"}
     tip_seg = [(f, v) for f in range(num_fingers) for v in range(n)
                if keep[v] and v // num_joints != f
-               and (min(last(f), v), max(last(f), v)) not in excluded
-               and ("tip_link", f, v) not in unreachable]
+               and pair(last(f), v) not in excluded
+               and ("tip_link", f, v) not in unreachable
+               and not (f in covered and pair(last(f), v) in settled)]
+    tip_links = set(tip_seg) | {(f, v) for kind, f, v in unreachable if kind == "tip_link"}
     tip_tip = [(a, b) for a in range(num_fingers) for b in range(a + 1, num_fingers)
-               if ("tip_tip", a, b) not in unreachable]
+               if ("tip_tip", a, b) not in unreachable
+               and not (a in covered and b in covered and pair(last(a), last(b)) in settled)
+               and not (a in covered and (b, last(a)) in tip_links)
+               and not (b in covered and (a, last(b)) in tip_links)]
     return seg, tip_seg, tip_tip
+
+
+def covered_tips(hand: Hand) -> tuple[int, ...]:
+    """Fingers whose fingertip sphere lies inside their last link's capsule (radius at most
+    the link's, both known at trace time); the capsule's segment ends at the fingertip
+    centre, so any overlap of the sphere is an overlap of the capsule."""
+    rt, rl = static_value(hand.fingertip_radius), static_value(hand.link_radius)
+    if rt is None or rl is None:
+        return ()
+    rt = np.broadcast_to(np.asarray(rt), hand.lower.shape[:1])
+    rl = np.broadcast_to(np.asarray(rl), hand.lower.shape)
+    return tuple(f for f in range(hand.num_fingers) if rt[f] <= rl[f, -1])
 
 
 def rule_link_collision(ctx: GraspContext) -> jax.Array:
@@ -208,7 +232,9 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     checked), when a fingertip sphere overlaps a link of another finger, or two fingertip
     spheres overlap; pairs of bodies the hand's model never lets collide
     (``info.excluded_links``) are skipped, and so are the pairs no in-range genome brings
-    together (``info.unreachable_pairs``, computed when a model is loaded).  Zero-length links
+    together (``info.unreachable_pairs``, computed when a model is loaded) and the pairs of a
+    fingertip inside its own distal capsule that the capsule's pairs imply
+    (:func:`covered_tips`: every fingertip of the Shadow and Allegro models).  Zero-length links
     are merged into the next link (see :func:`collision_pairs`); for the Salisbury hand this
     leaves 12 link pairs, 12 tip-link pairs and 3 tip pairs.
     """
@@ -217,7 +243,8 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     f, j = hand.num_fingers, len(starts)
     seg, tip_seg, tip_tip = collision_pairs(f, j, static_link_lengths(hand),
                                             frozenset(hand.info.excluded_links),
-                                            frozenset(hand.info.unreachable_pairs))
+                                            frozenset(hand.info.unreachable_pairs),
+                                            covered_tips(hand))
     t = _tips(ctx)
     if len(seg) + len(tip_seg) + len(tip_tip) > _UNROLLED_PAIRS:
         return _link_collision_gathered(hand, starts, ends, t, j, seg, tip_seg, tip_tip)

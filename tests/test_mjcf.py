@@ -521,19 +521,28 @@ def test_unreachable_pairs_never_meet(name):
 
 
 @pytest.mark.parametrize("name", ["shadow", "allegro", "shadow_tendon"])
-def test_unreachable_pairs_keep_the_verdict(name):
-    """The self-collision rule without the unreachable pairs gives the verdict of the rule
-    with every pair, genome by genome: random genomes (many of which collide), and for every
-    dropped pair the genomes of a dense sampling that bring it closest."""
+def test_unreachable_pairs_keep_the_verdict(name, monkeypatch):
+    """The self-collision rule without the unreachable pairs and the covered fingertips' pairs
+    gives the verdict of the rule with every pair, genome by genome: random genomes (many of
+    which collide), and for every dropped pair the genomes of a dense sampling that bring it
+    closest."""
     from jaxgrasp import fitness as fit
     from jaxgrasp import rules
 
     hand, _ = load(name)
     full = hand._replace(info=dataclasses.replace(hand.info, unreachable_pairs=()))
-    pairs = hand.info.unreachable_pairs
-    assert pairs
+    f, j = hand.lower.shape
+    every_pair = rules.collision_pairs(f, j, rules.static_link_lengths(hand),
+                                       frozenset(hand.info.excluded_links))
+    kept = rules.collision_pairs(f, j, rules.static_link_lengths(hand),
+                                 frozenset(hand.info.excluded_links),
+                                 frozenset(hand.info.unreachable_pairs), rules.covered_tips(hand))
+    dropped = [(kind, *p) for kind, a, b in zip(("link", "tip_link", "tip_tip"), every_pair,
+                                                 kept, strict=True)
+               for p in sorted(set(a) - set(b))]
+    assert hand.info.unreachable_pairs and rules.covered_tips(hand)
     dense = _box_genomes(hand, 20000, seed=12)
-    d, _ = _pair_distances(hand, dense, pairs)
+    d, _ = _pair_distances(hand, dense, dropped)
     closest = dense[np.argsort(d, axis=0)[:20].ravel()]
     q = np.concatenate([_random_q(hand, 4000, seed=13), closest])
     box = jaxgrasp.Box(size=(0.5, 0.5, 0.5), position=(0.0, 0.0, -30.0))
@@ -543,7 +552,9 @@ def test_unreachable_pairs_keep_the_verdict(name):
         return np.asarray(jax.jit(jax.vmap(lambda g: rules.rule_link_collision(
             fit.make_context(h, g, box, params))))(jnp.asarray(q, jnp.float32)))
 
-    pruned, every = verdicts(hand), verdicts(full)
+    pruned = verdicts(hand)
+    monkeypatch.setattr(rules, "covered_tips", lambda h: ())
+    every = verdicts(full)
     assert 0.05 < every.mean() < 0.95  # both verdicts occur
     np.testing.assert_array_equal(pruned, every)
 
@@ -560,8 +571,14 @@ def test_unreachable_pairs_shadow_count():
     before = [len(p) for p in rules.collision_pairs(*args)]
     after = [len(p) for p in rules.collision_pairs(*args,
                                                    frozenset(hand.info.unreachable_pairs))]
+    covered = [len(p) for p in rules.collision_pairs(*args,
+                                                     frozenset(hand.info.unreachable_pairs),
+                                                     rules.covered_tips(hand))]
     assert before == [109, 64, 10]  # 183 pairs
-    assert after == [87, 62, 10]  # 159 pairs remain: 24 dropped
+    assert after[0] == 87  # 22 link pairs never meet
+    # every fingertip sphere lies in its distal capsule: the link pairs imply the tip pairs
+    assert rules.covered_tips(hand) == (0, 1, 2, 3, 4)
+    assert covered == [87, 0, 0]
     sal = salisbury_hand()
     assert sal.info.unreachable_pairs == ()
     assert [len(p) for p in rules.collision_pairs(3, 3, rules.static_link_lengths(sal))] == [
