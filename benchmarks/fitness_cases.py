@@ -10,7 +10,8 @@ Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.r
 reaches), its fitness ``jit(vmap(problem.fitness))`` over ``--population`` random in-range
 genomes, the object an argument as in the search.  Per case: compile seconds, the median of
 ``--repeats`` timed calls, evaluations per second, and the time per evaluation relative to
-the first case (the Salisbury hand on the box) and to the same hand on the box.  The speed
+the first case (the Salisbury hand on the box) and to the same hand on the box, each ratio
+from calls of the two in turn (:func:`paired_ratio`: load changes during the run cancel).  The speed
 targets: a Shadow-hand evaluation at most 3x a Salisbury one, every object within 3x of the
 box.  ``--mesh-subdivide N`` splits every face of ``--mesh`` into four, ``N`` times
 (``trimesh``'s midpoint subdivision: the same surface with 4^N times the faces), for a mesh of
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import tempfile
 import time
 
@@ -83,14 +85,15 @@ def measure(flags: dict, population: int, repeats: int, seed: int, rules=None) -
     t0 = time.perf_counter()
     compiled = fn.lower(q, obj).compile()
     compile_s = time.perf_counter() - t0
-    res = common.time_repeats(lambda: jax.block_until_ready(compiled(q, obj)), repeats, 30.0)
+    call = lambda: jax.block_until_ready(compiled(q, obj))  # noqa: E731
+    res = common.time_repeats(call, repeats, 30.0)
     value, feasible = res["result"]
     return {"hand": problem.hand.info.name, "fingers": problem.hand.num_fingers,
             "joints": problem.hand.num_joints, "object": obj.geometry().label,
             "compile_s": compile_s, "median_s": res["median_s"], "times_s": res["times"],
             "evaluations": population, "evals_per_s": population / res["median_s"],
             "finite_fraction": float(np.mean(np.isfinite(np.asarray(value)))),
-            "feasible_fraction": float(np.mean(np.asarray(feasible)))}
+            "feasible_fraction": float(np.mean(np.asarray(feasible)))}, call
 
 
 def measure_search(flags: dict, generations: int, repeats: int, seed: int) -> dict:
@@ -105,12 +108,28 @@ def measure_search(flags: dict, generations: int, repeats: int, seed: int) -> di
     t0 = time.perf_counter()
     compiled = jax.jit(lambda k, o: search.run(k, generations, o)).lower(key, obj).compile()
     compile_s = time.perf_counter() - t0
-    res = common.time_repeats(lambda: jax.block_until_ready(compiled(key, obj)), repeats, 60.0)
+    call = lambda: jax.block_until_ready(compiled(key, obj))  # noqa: E731
+    res = common.time_repeats(call, repeats, 60.0)
     evals = common.search_evaluations(search.config, generations)
     return {"search_generations": generations, "search_population": search.config.population_size,
             "search_compile_s": compile_s, "search_median_s": res["median_s"],
             "search_times_s": res["times"], "search_evaluations": evals,
-            "search_evals_per_s": evals / res["median_s"]}
+            "search_evals_per_s": evals / res["median_s"]}, call
+
+
+def paired_ratio(reference, call, repeats: int) -> float:
+    """Time per call of ``call`` over that of ``reference`` (the same number of evaluations),
+    the two called in turn ``repeats`` times and the medians compared: a change of the
+    machine's load during the run moves both alike.  1 for the reference itself."""
+    if call is reference:
+        return 1.0
+    t_ref, t_call = [], []
+    for _ in range(max(repeats, 1)):
+        for fn, out in ((reference, t_ref), (call, t_call)):
+            t0 = time.perf_counter()
+            fn()
+            out.append(time.perf_counter() - t0)
+    return statistics.median(t_call) / statistics.median(t_ref)
 
 
 def subdivided(path: str, times: int, folder: str) -> str:
@@ -140,7 +159,8 @@ def main(argv=None) -> dict:
     if args.mesh and args.mesh_subdivide > 0:
         args.mesh = subdivided(args.mesh, args.mesh_subdivide, tempfile.mkdtemp())
     rows = []
-    hand_box = {}
+    hand_box = {}  # hand -> its box case's timed call
+    first = first_search = None  # the first case's timed calls: every ratio's reference
     path = args.json or common.result_path("fitness-cases")
     result = {"benchmark": "fitness-cases", "population": args.population, "mesh": args.mesh,
               "repeats": args.repeats, "rows": rows}
@@ -154,19 +174,21 @@ def main(argv=None) -> dict:
             flags = dict(OBJECT_FLAGS.get(kind, {}), hand=hand)
             if kind == "mesh":
                 flags.update(object="mesh", mesh=args.mesh)
-            row = measure(flags, args.population, args.repeats, args.seed)
+            row, call = measure(flags, args.population, args.repeats, args.seed)
             row["case"] = f"{hand}/{kind}"
-            row["time_ratio_vs_first"] = (rows[0]["evals_per_s"] / row["evals_per_s"]
-                                          if rows else 1.0)
+            first = first or call
+            row["time_ratio_vs_first"] = paired_ratio(first, call, args.repeats)
             if kind == "box":
-                hand_box[hand] = row["evals_per_s"]
-            row["time_ratio_vs_hand_box"] = (hand_box[hand] / row["evals_per_s"]
+                hand_box[hand] = call
+            row["time_ratio_vs_hand_box"] = (paired_ratio(hand_box[hand], call, args.repeats)
                                              if hand in hand_box else None)
             if args.search_generations:
-                row.update(measure_search(flags, args.search_generations, args.repeats,
-                                          args.seed))
-                row["search_ratio_vs_first"] = (rows[0]["search_evals_per_s"]
-                                                / row["search_evals_per_s"] if rows else 1.0)
+                found, search_call = measure_search(flags, args.search_generations,
+                                                    args.repeats, args.seed)
+                row.update(found)
+                first_search = first_search or search_call
+                row["search_ratio_vs_first"] = paired_ratio(first_search, search_call,
+                                                            args.repeats)
             rows.append(row)
             show(row)
             common.finish(result, path, quiet=True)  # each row kept if the run is cut short
@@ -174,13 +196,14 @@ def main(argv=None) -> dict:
                 from jaxgrasp.rules import DEFAULT_RULES
 
                 for rule in ("none", *DEFAULT_RULES):
-                    sub = measure(flags, args.population, args.repeats, args.seed,
-                                  rules=() if rule == "none" else (rule,))
+                    sub, sub_call = measure(flags, args.population, args.repeats, args.seed,
+                                            rules=() if rule == "none" else (rule,))
                     sub["case"] = f"{hand}/{kind}/rules={rule}"
                     sub["object"] = f"rules={rule}"
-                    sub["time_ratio_vs_first"] = rows[0]["evals_per_s"] / sub["evals_per_s"]
-                    sub["time_ratio_vs_hand_box"] = (hand_box[hand] / sub["evals_per_s"]
-                                                     if hand in hand_box else None)
+                    sub["time_ratio_vs_first"] = paired_ratio(first, sub_call, args.repeats)
+                    sub["time_ratio_vs_hand_box"] = (
+                        paired_ratio(hand_box[hand], sub_call, args.repeats)
+                        if hand in hand_box else None)
                     rows.append(sub)
                     show(sub)
     return common.finish(result, path)

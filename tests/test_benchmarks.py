@@ -70,3 +70,25 @@ def test_physics_batch_mjx_smallest_setting(tmp_path):
     result = physics_batch.main(["--grasps", "2", "--skip-cpu", "--mjx-batch", "2",
                                  "--mjx-steps", "2", "--json", str(tmp_path / "p.json")])
     assert result["mjx"]["batch"] == 2 and result["mjx"]["projected_grasps_per_s"] > 0
+
+
+def test_fitness_cases_smallest_setting(tmp_path):
+    """``benchmarks.fitness_cases`` at its smallest: every row's rates and paired ratios, the
+    whole search per evaluation, and the JSON it writes."""
+    from benchmarks import fitness_cases
+
+    out = tmp_path / "fc.json"
+    fitness_cases.main(["--population", "64", "--repeats", "2", "--hands", "salisbury",
+                        "--objects", "box", "sphere", "--search-generations", "2",
+                        "--json", str(out)])
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["case"] for r in rows] == ["salisbury/box", "salisbury/sphere"]
+    box, sphere = rows
+    assert box["time_ratio_vs_first"] == box["time_ratio_vs_hand_box"] == 1.0
+    assert box["search_ratio_vs_first"] == 1.0
+    assert sphere["time_ratio_vs_first"] > 0 and sphere["time_ratio_vs_hand_box"] > 0
+    for r in rows:
+        assert r["evals_per_s"] > 0 and r["feasible_fraction"] >= 0
+        # the initial population, then two offspring sets a generation
+        assert r["search_evaluations"] > 2 * r["search_population"]
+        assert r["search_evals_per_s"] > 0
