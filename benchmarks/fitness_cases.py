@@ -8,7 +8,9 @@ side in one process, with the ratio to the Salisbury hand on the paper's box.
 Every case is the CLI's problem for that hand and object (``python -m jaxgrasp.run --hand H
 --object K``: the paper's objective, every default rule, the object placed where the hand
 reaches), its fitness ``jit(vmap(problem.fitness))`` over ``--population`` random in-range
-genomes, the object an argument as in the search.  Per case: compile seconds, the median of
+genomes held with the population on the last axis and with the fitness parameters of the
+search (``problem.params_for()``), as the search evaluates them, the object an argument as in
+the search.  Per case: compile seconds, the median of
 ``--repeats`` timed calls, evaluations per second, and the time per evaluation relative to
 the first case (the Salisbury hand on the box) and to the same hand on the box, each ratio
 from calls of the two in turn (:func:`paired_ratio`: load changes during the run cancel).  The speed
@@ -28,6 +30,7 @@ Results: ``benchmarks/results/fitness-cases_<device>.json`` (``--json`` elsewher
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import tempfile
@@ -81,7 +84,12 @@ def measure(flags: dict, population: int, repeats: int, seed: int, rules=None) -
     lo, hi = np.asarray(problem.lower), np.asarray(problem.upper)
     q = jnp.asarray((lo + np.random.default_rng(seed).random((population, *lo.shape))
                      * (hi - lo)).astype(np.float32))
-    fn = jax.jit(lambda x, o: jax.vmap(problem.fitness, in_axes=(0, None))(x, o))
+    # the population on the last axis, as the search evaluates it (jaxgrasp.evolve: XLA:CPU
+    # vectorises a genome's small finger and joint axes poorly)
+    q = jnp.moveaxis(q, 0, -1)
+    # and with the parameters the search uses (params_for: a thick box's cheaper exact area)
+    fitness = functools.partial(problem.fitness, params=problem.params_for())
+    fn = jax.jit(lambda x, o: jax.vmap(fitness, in_axes=(-1, None))(x, o))
     t0 = time.perf_counter()
     compiled = fn.lower(q, obj).compile()
     compile_s = time.perf_counter() - t0
@@ -119,13 +127,15 @@ def measure_search(flags: dict, generations: int, repeats: int, seed: int) -> di
 
 def paired_ratio(reference, call, repeats: int) -> float:
     """Time per call of ``call`` over that of ``reference`` (the same number of evaluations),
-    the two called in turn ``repeats`` times and the medians compared: a change of the
-    machine's load during the run moves both alike.  1 for the reference itself."""
+    the two called in turn ``repeats`` times (each timed on its second call in a row) and the
+    medians compared: a change of the machine's load during the run moves both alike.  1 for
+    the reference itself."""
     if call is reference:
         return 1.0
     t_ref, t_call = [], []
     for _ in range(max(repeats, 1)):
         for fn, out in ((reference, t_ref), (call, t_call)):
+            fn()  # untimed: the first call after the other case's runs on cold caches
             t0 = time.perf_counter()
             fn()
             out.append(time.perf_counter() - t0)
