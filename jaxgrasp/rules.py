@@ -328,6 +328,18 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     return ok
 
 
+def _runs(idx) -> list[tuple[int, int]]:
+    """Static indices as ``(start, stop)`` runs of consecutive ones: ``[3, 4, 5, 1]`` ->
+    ``[(3, 6), (1, 2)]``."""
+    runs = []
+    for i in map(int, idx):
+        if runs and runs[-1][1] == i:
+            runs[-1] = (runs[-1][0], i + 1)
+        else:
+            runs.append((i, i + 1))
+    return runs
+
+
 def _batch(x, f_count):
     return tuple(np.shape(x)[:-1]) + (f_count,)
 
@@ -454,26 +466,63 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
 
 def _palm_ok_batched(ctx: GraspContext, planes: np.ndarray, ends, exempt) -> jax.Array:
     """:func:`rule_palm` for a palm of several solids (``planes`` ``[S, K, 4]`` known while
-    tracing): every checked point against every face plane in one ``[..., P, S, K]`` product,
-    instead of a few operations on ``[..., F]`` arrays per point, solid and plane.  Padding
-    rows give ``-inf``, so they never bound a solid."""
+    tracing), on ``[..., P]`` arrays of every checked point.  Each distinct face normal (up to
+    its sign) is dotted with the points once: the solids of a palm made of boxes share their
+    orientations, so a box's six planes cost three products or none."""
     f_count, j_count = ctx.hand.num_fingers, len(ends)
-    normals = planes[..., :3]
-    pad = ~normals.any(axis=-1)
-    offsets = np.where(pad, np.inf, planes[..., 3])
-    keep = [(j, f) for j in range(j_count) for f in range(f_count)
-            if f * j_count + j not in exempt]
-    pts = jnp.stack([jnp.stack([c[..., f] for c in ends[j]], -1) for j, f in keep], -2)
-    tips = jnp.stack(_tips(ctx), -1)  # [..., F, 3]
+    runs = _runs([j * f_count + f for j in range(j_count) for f in range(f_count)
+                  if f * j_count + j not in exempt])
+    pts = tuple(jnp.concatenate([x[..., a:b] for a, b in runs], axis=-1)
+                for x in (jnp.concatenate([jnp.broadcast_to(e[c], _batch(e[c], f_count))
+                                           for e in ends], axis=-1) for c in range(3)))
+    tips = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in _tips(ctx))
+    rows = [(p, k) for p in range(planes.shape[0]) for k in range(planes.shape[1])
+            if planes[p, k, :3].any()]  # padding rows never bound a solid
+    if not rows:
+        return jnp.asarray(True)
+    basis, which = [], {}
+    for p, k in rows:
+        n = planes[p, k, :3]
+        for i, m in enumerate(basis):
+            if np.array_equal(n, m) or np.array_equal(n, -m):
+                which[p, k] = (i, 1.0 if np.array_equal(n, m) else -1.0)
+                break
+        else:
+            which[p, k] = (len(basis), 1.0)
+            basis.append(n)
 
-    def clearance(x):  # [..., P, 3] -> [..., P, S]
-        val = jnp.einsum("...pc,skc->...psk", x, jnp.asarray(normals, x.dtype)) - offsets
-        return jnp.max(val, axis=-1)
+    def clearance(x):  # per solid, [..., N] of the points x (components)
+        dots = [_static_dot(n, x) for n in basis]
+        out = {}
+        for p, k in rows:
+            i, sign = which[p, k]
+            val = (dots[i] if sign > 0 else -dots[i]) - float(planes[p, k, 3])
+            out[p] = val if p not in out else jnp.maximum(out[p], val)
+        return list(out.values())
 
-    links_ok = jnp.all(clearance(pts) >= ctx.params.palm_clearance)
-    r = jnp.asarray(ctx.hand.fingertip_radius)
-    tips_ok = jnp.all(clearance(tips) >= (r if r.ndim == 0 else r[:, None]))
+    # the smallest clearance over the solids first, then one reduction over the points
+    links_ok = jnp.all(_minimum(clearance(pts)) >= ctx.params.palm_clearance)
+    tips_ok = jnp.all(_minimum(clearance(tips)) >= ctx.hand.fingertip_radius)
     return links_ok & tips_ok
+
+
+def _minimum(values):
+    """The elementwise minimum of a list of arrays."""
+    out = values[0]
+    for v in values[1:]:
+        out = jnp.minimum(out, v)
+    return out
+
+
+def _static_dot(n: np.ndarray, x):
+    """``n . x`` for a normal known while tracing and points ``x`` (components): zero
+    coefficients drop out and unit ones multiply by nothing."""
+    val = None
+    for c, xi in zip(map(float, n), x, strict=True):
+        if c != 0.0:
+            term = xi if c == 1.0 else (-xi if c == -1.0 else c * xi)
+            val = term if val is None else val + term
+    return val
 
 
 RULES: dict[str, Callable[[GraspContext], jax.Array]] = {

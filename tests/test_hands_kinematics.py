@@ -311,6 +311,62 @@ def test_palm_rule_of_several_solids_is_the_rule_of_one():
     np.testing.assert_array_equal(two, one)
 
 
+def _box_planes(center, half, rotation):
+    """The six face planes ``(n, d)``, ``n . x <= d`` inside, of a rotated box."""
+    rows = []
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            n = sign * rotation[:, axis]
+            rows.append([*n, float(n @ np.asarray(center)) + half[axis]])
+    return rows
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 23.0])
+def test_palm_rule_of_several_solids_against_float64(tilt_deg):
+    """A palm of three boxes (two sharing an orientation, tilted by ``tilt_deg`` about x, one
+    about z; a padding row on one): the rule's verdicts are those of a float64 NumPy
+    reference on the same link ends and fingertips, genome by genome, away from the
+    threshold by float32 rounding."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp.hands import rot_z
+    from jaxgrasp.kinematics import forward_kinematics
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    c, s = np.cos(np.deg2rad(tilt_deg)), np.sin(np.deg2rad(tilt_deg))
+    rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    solids = [_box_planes([0.0, 0.0, 1.8], [0.3, 1.5, 0.4], rx),
+              _box_planes([0.0, 1.0, 2.6], [0.5, 0.3, 0.4], rx),
+              _box_planes([-0.8, 0.0, -0.3], [0.3, 0.4, 0.2], rot_z(0.4))
+              + [[0.0, 0.0, 0.0, 0.0]]]
+    solids = [rows + [[0.0, 0.0, 0.0, 0.0]] * (7 - len(rows)) for rows in solids]
+    planes = np.asarray(solids)
+    hand = hand._replace(palm_planes=planes)
+    box = Box((1.0, 1.0, 1.0), position=(0.0, 0.0, 4.0))
+    lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
+    q = jnp.asarray(lo + np.random.default_rng(2).random((4000, *lo.shape)) * (hi - lo),
+                    jnp.float32)
+    got = np.asarray(jax.jit(jax.vmap(lambda g: fit.feasibility(
+        fit.make_context(hand, g, box), ["palm"])[0]))(q))
+
+    kin = jax.vmap(lambda g: forward_kinematics(hand, g))(q)
+    ends = np.asarray(kin.segment_ends, np.float64)  # [N, F, J, 3]
+    tips = np.asarray(kin.fingertips, np.float64)  # [N, F, 3]
+
+    def clearance(x):  # [..., 3] -> [..., S]
+        n, d = planes[..., :3].astype(np.float64), planes[..., 3].astype(np.float64)
+        val = np.einsum("...c,skc->...sk", x, n) - d
+        return np.where(n.any(-1), val, -np.inf).max(-1)
+
+    r = np.asarray(hand.fingertip_radius, np.float64)
+    margin_links = (clearance(ends).min(-1) - fit.FitnessParams().palm_clearance).min((-1, -2))
+    margin_tips = (clearance(tips).min(-1) - r).min(-1)
+    margin = np.minimum(margin_links, margin_tips)
+    clear = np.abs(margin) > 1e-5
+    assert 0.05 < (margin >= 0).mean() < 0.95  # both verdicts occur
+    np.testing.assert_array_equal(got[clear], (margin >= 0)[clear])
+
+
 def test_link_collision_gathered_is_the_unrolled_rule(monkeypatch):
     """Above ``_UNROLLED_PAIRS`` checked pairs the self-collision rule gathers its pairs into
     arrays (a five-finger hand); both forms give the same verdict, genome by genome."""
