@@ -109,27 +109,51 @@ def _triangle(ctx: GraspContext):
     return two_s, ab, ac, bc
 
 
-def _plane_normal(c: jax.Array) -> jax.Array:
-    """``[3]`` unit eigenvector of the smallest eigenvalue of the symmetric ``c [3, 3]``
-    (closed form: Smith's trigonometric eigenvalue, then the largest cross product of two rows
-    of ``c - lambda I``); ``+z`` when ``c`` has no preferred direction."""
-    q = jnp.trace(c) / 3.0
-    off = c[0, 1] ** 2 + c[0, 2] ** 2 + c[1, 2] ** 2
-    p2 = (c[0, 0] - q) ** 2 + (c[1, 1] - q) ** 2 + (c[2, 2] - q) ** 2 + 2.0 * off
+def _plane_normal(c):
+    """Unit eigenvector (3-tuple) of the smallest eigenvalue of the symmetric ``3 x 3``
+    matrix ``c`` (nested lists of scalars, read ``c[i][k]`` for ``i <= k``; closed form:
+    Smith's trigonometric eigenvalue, then the largest cross product of two rows of
+    ``c - lambda I``, the first on ties); ``+z`` when ``c`` has no preferred direction."""
+    c00, c01, c02, c11, c12, c22 = c[0][0], c[0][1], c[0][2], c[1][1], c[1][2], c[2][2]
+    q = (c00 + c11 + c22) / 3.0
+    off = c01 * c01 + c02 * c02 + c12 * c12
+    p2 = jnp.square(c00 - q) + jnp.square(c11 - q) + jnp.square(c22 - q) + 2.0 * off
     p = jnp.sqrt(p2 / 6.0)
-    safe_p = jnp.where(p > 0.0, p, 1.0)
-    b = (c - q * jnp.eye(3, dtype=c.dtype)) / safe_p
-    r = jnp.clip(jnp.linalg.det(b) / 2.0, -1.0, 1.0)
-    phi = jnp.arccos(r) / 3.0
+    inv_p = 1.0 / jnp.where(p > 0.0, p, 1.0)
+    b00, b11, b22 = (c00 - q) * inv_p, (c11 - q) * inv_p, (c22 - q) * inv_p
+    b01, b02, b12 = c01 * inv_p, c02 * inv_p, c12 * inv_p
+    det = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+           + b02 * (b01 * b12 - b11 * b02))
+    phi = jnp.arccos(jnp.clip(det / 2.0, -1.0, 1.0)) / 3.0
     lam = q + 2.0 * p * jnp.cos(phi + 2.0 * math.pi / 3.0)
-    m = c - lam * jnp.eye(3, dtype=c.dtype)
-    cands = jnp.stack([jnp.cross(m[0], m[1]), jnp.cross(m[0], m[2]), jnp.cross(m[1], m[2])])
-    n2 = jnp.sum(cands * cands, axis=-1)
-    best = cands[jnp.argmax(n2)]
-    norm2 = jnp.max(n2)
+    m = ((c00 - lam, c01, c02), (c01, c11 - lam, c12), (c02, c12, c22 - lam))
+    cross = lambda x, y: (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2],  # noqa: E731
+                          x[0] * y[1] - x[1] * y[0])
+    cands = (cross(m[0], m[1]), cross(m[0], m[2]), cross(m[1], m[2]))
+    n2 = [dot_c(v, v) for v in cands]
+    first = (n2[0] >= n2[1]) & (n2[0] >= n2[2])
+    second = n2[1] >= n2[2]
+    best = tuple(jnp.where(first, x, jnp.where(second, y, z)) for x, y, z in zip(*cands))
+    norm2 = jnp.where(first, n2[0], jnp.where(second, n2[1], n2[2]))
     ok = norm2 > 1e-30
-    z = jnp.array([0.0, 0.0, 1.0], c.dtype)
-    return jnp.where(ok, best / jnp.sqrt(jnp.where(ok, norm2, 1.0)), z)
+    inv = 1.0 / jnp.sqrt(jnp.where(ok, norm2, 1.0))
+    return (jnp.where(ok, best[0] * inv, 0.0), jnp.where(ok, best[1] * inv, 0.0),
+            jnp.where(ok, best[2] * inv, 1.0))
+
+
+def _sort_by(key, *payload):
+    """Lists of ``N`` arrays sorted by ``key`` (ascending, stable: as ``argsort``), by an
+    odd-even transposition network of compare-exchanges: a few selects per pair instead of
+    a sort, which vmaps into elementwise operations."""
+    key, payload = list(key), [list(v) for v in payload]
+    n = len(key)
+    for r in range(n):
+        for i in range(r % 2, n - 1, 2):
+            swap = key[i] > key[i + 1]
+            for v in [key, *payload]:
+                v[i], v[i + 1] = (jnp.where(swap, v[i + 1], v[i]),
+                                  jnp.where(swap, v[i], v[i + 1]))
+    return key, *payload
 
 
 def fingertip_polygon(points: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -142,23 +166,33 @@ def fingertip_polygon(points: jax.Array) -> tuple[jax.Array, jax.Array]:
     from its next to its previous edge, in ``[0, 2 pi)`` (rad; they sum to ``(N - 2) pi``).
     Coincident points give an angle of 0.  Returns ``(area [], angles [N])``.
     """
-    centre = jnp.mean(points, axis=0)
-    d = points - centre
-    n = _plane_normal(d.T @ d / points.shape[0])
+    return _polygon_c(tuple(points[..., c] for c in range(3)))
+
+
+def _polygon_c(t):
+    """:func:`fingertip_polygon` of the points ``t`` (3-tuple of ``[..., N]``)."""
+    n = t[0].shape[-1]
+    pts = [tuple(x[..., i] for x in t) for i in range(n)]
+    centre = tuple(sum(p[c] for p in pts) / n for c in range(3))
+    d = [tuple(p[c] - centre[c] for c in range(3)) for p in pts]
+    cov = [[sum(v[i] * v[k] for v in d) / n if k >= i else None for k in range(3)]
+           for i in range(3)]
+    nx, ny, nz = _plane_normal(cov)
     # an orthonormal in-plane basis (Duff et al. 2017)
-    sign = jnp.where(n[2] >= 0.0, 1.0, -1.0)
-    a = -1.0 / (sign + n[2])
-    bb = n[0] * n[1] * a
-    e1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * bb, -sign * n[0]])
-    e2 = jnp.stack([bb, sign + n[1] * n[1] * a, -n[1]])
-    u, v = d @ e1, d @ e2
-    order = jnp.argsort(jnp.arctan2(v, u))
-    u, v = u[order], v[order]
-    un, vn = jnp.roll(u, -1), jnp.roll(v, -1)
-    up, vp = jnp.roll(u, 1), jnp.roll(v, 1)
-    area = 0.5 * jnp.sum(u * vn - un * v)
-    nx, ny, px, py = un - u, vn - v, up - u, vp - v
-    angle = jnp.arctan2(nx * py - ny * px, nx * px + ny * py)
+    sign = jnp.where(nz >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + nz)
+    bb = nx * ny * a
+    e1 = (1.0 + sign * nx * nx * a, sign * bb, -sign * nx)
+    e2 = (bb, sign + ny * ny * a, -ny)
+    u = [dot_c(v, e1) for v in d]
+    v = [dot_c(w, e2) for w in d]
+    _, u, v = _sort_by([jnp.arctan2(y, x) for x, y in zip(u, v)], u, v)
+    u, v = jnp.stack(u, -1), jnp.stack(v, -1)
+    un, vn = jnp.roll(u, -1, -1), jnp.roll(v, -1, -1)
+    up, vp = jnp.roll(u, 1, -1), jnp.roll(v, 1, -1)
+    area = 0.5 * jnp.sum(u * vn - un * v, -1)
+    ex, ey, px, py = un - u, vn - v, up - u, vp - v
+    angle = jnp.arctan2(ex * py - ey * px, ex * px + ey * py)
     angle = jnp.where(angle < 0.0, angle + 2.0 * math.pi, angle)
     return jnp.maximum(area, 0.0), angle
 
@@ -168,7 +202,7 @@ def _polygon(ctx: GraspContext):
     than three fingers (and no ``params.finger_roles``), else ``None`` (the triangle)."""
     if ctx.params.finger_roles is not None or ctx.hand.num_fingers <= 3:
         return None
-    return fingertip_polygon(jnp.stack(kin_parts(ctx).tips, axis=-1))
+    return _polygon_c(kin_parts(ctx).tips)
 
 
 # ----------------------------------------------------------------------------- the paper's
