@@ -8,6 +8,7 @@ import pkgutil
 import sys
 
 import jax
+import numpy as np
 import pytest
 
 import jaxgrasp
@@ -38,6 +39,7 @@ EXPORTS = {
 # The README's grasp search, verbatim (README.md shows this block).
 SNIPPET = '''\
 import jax
+import numpy as np
 import jaxgrasp
 
 hand = jaxgrasp.salisbury_hand()
@@ -126,8 +128,11 @@ def test_the_search_runs_its_whole_schedule():
 
 
 def test_the_readme_grasp_search_is_the_clis_default_grasp():
-    """The README's ten lines run as written and find the CLI's default grasp bit for bit
-    (the full 400 x 5000 run: the only one in the suite)."""
+    """The README's ten lines run as written and find the CLI's default grasp (the full
+    400 x 5000 run: the only one in the suite): bit for bit on the processor that recorded
+    it; elsewhere XLA's code for that processor rounds the last bits differently, the search
+    ends on a neighbouring genome (the same fitness to 1e-5, the joints to 2e-3 rad, the
+    quality measures to 5 %)."""
     printed = io.StringIO()
     namespace = {}
     with contextlib.redirect_stdout(printed):
@@ -137,6 +142,12 @@ def test_the_readme_grasp_search_is_the_clis_default_grasp():
                                           str(report["quality"]["epsilon"])]
     if jax.default_backend() != "cpu":
         pytest.skip("the CLI's default grasp was recorded on the CPU")
-    for key in ("fitness", "joint_angles", "quality", "feasible"):
-        assert report[key] == CLI_DEFAULT[key], key
+    assert report["feasible"] == CLI_DEFAULT["feasible"]
+    np.testing.assert_allclose(report["fitness"], CLI_DEFAULT["fitness"], rtol=1e-5)
+    np.testing.assert_allclose(report["joint_angles"], CLI_DEFAULT["joint_angles"], atol=2e-3)
+    for key, value in CLI_DEFAULT["quality"].items():
+        if isinstance(value, bool):
+            assert report["quality"][key] == value, key
+        else:
+            np.testing.assert_allclose(report["quality"][key], value, rtol=5e-2, err_msg=key)
     assert int(result.state.evaluations) == CLI_DEFAULT["evaluations"]

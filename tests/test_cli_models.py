@@ -92,18 +92,26 @@ def test_a_mesh_runs(tmp_path):
     assert np.isfinite(r["fitness"])
 
 
+def _model_hand_record(r):
+    """The keys a model hand's result.json adds (its model, root body, joints, fingertips)."""
+    assert r["hand"]["model_file"] and os.path.exists(r["hand"]["model_file"])
+    assert r["hand"]["root_body"] and len(r["fingertips"]) >= 2
+    assert all(isinstance(v, float) for v in r["joints"].values()) and len(r["joints"]) >= 8
+    np.testing.assert_allclose(np.asarray(r["object_in_root_body"]["position"]),
+                               np.asarray(r["object"]["position"]) * 0.0254, rtol=1e-9)
+
+
+# the default suite runs Allegro with a mesh below (its search compiles for a minute on two
+# cores); these box runs of the model hands are the long checks
+@pytest.mark.slow
 @pytest.mark.parametrize("hand", [
-    pytest.param("shadow", marks=pytest.mark.slow),  # a five-finger search compiles for minutes
+    "shadow",
     pytest.param(ALLEGRO, marks=pytest.mark.skipif(not os.path.exists(ALLEGRO),
                                                    reason="needs ../shared/hands"))])
 def test_model_hands_run(hand, tmp_path):
     r = _run(["--hand", hand, "--preset", "small"], tmp_path)
-    assert r["hand"]["model_file"] and os.path.exists(r["hand"]["model_file"])
-    assert r["hand"]["root_body"] and len(r["fingertips"]) >= 2
-    assert all(isinstance(v, float) for v in r["joints"].values()) and len(r["joints"]) >= 8
+    _model_hand_record(r)
     assert r["object"]["size"] == [1.0, 1.0, 1.0]
-    np.testing.assert_allclose(np.asarray(r["object_in_root_body"]["position"]),
-                               np.asarray(r["object"]["position"]) * 0.0254, rtol=1e-9)
 
 
 @pytest.mark.parametrize("args", [
@@ -122,7 +130,8 @@ def test_a_model_hand_grasps_validates_and_pictures_another_object(args, tmp_pat
     assert cli.main([*args, *flags, "--validate", "--out", str(out)]) == 0
     r = json.loads((out / "result.json").read_text())
     assert r["object"]["type"] == args[3] and r["object"]["unit"] == "inch"
-    assert np.isfinite(r["fitness"]) and r["hand"]["model_file"]
+    assert np.isfinite(r["fitness"])
+    _model_hand_record(r)
     v = r["validation"]
     assert isinstance(v["success"], bool) and len(v["directions"]) == 6
     assert np.isfinite(v["max_penetration"])
