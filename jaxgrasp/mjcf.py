@@ -351,6 +351,11 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
               name: str | None = None) -> Hand:
     """A :class:`~jaxgrasp.hands.Hand` from an MJCF file (the rules in the module docstring).
 
+    Loads of one unchanged file with the same arguments return the same hand (cached per
+    process, keyed by the file's path, size and modification time): proving the unreachable
+    self-collision pairs takes seconds for a five-finger hand, and a data set builds its
+    problem once per object.  The load's warnings are repeated on every call.
+
     Args:
         path: the MJCF file.
         fingertips: geom, site or body names, one per finger to keep (default: every finger).
@@ -365,6 +370,31 @@ def from_mjcf(path, fingertips: Sequence[str] | None = None, *, root: str | None
         ValueError: a missing or malformed file, a mesh MuJoCo cannot load, a model without
             hinge joints, an unknown name, fewer than two fingertips, a branching finger.
     """
+    try:
+        st = os.stat(path)
+        stamp = (os.fspath(path), os.path.abspath(path), st.st_size, st.st_mtime_ns)
+    except (OSError, TypeError):
+        stamp = None  # _load says what is wrong with the path
+    if stamp is None:
+        return _from_mjcf(path, fingertips, root, name)
+    tips = None if fingertips is None else tuple(str(t) for t in fingertips)
+    hand, said = _cached_load(stamp, tips, root, name)
+    for message, category in said:
+        warnings.warn(message, category, stacklevel=2)
+    return hand
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_load(stamp, fingertips, root, name):
+    """``(hand, warnings)`` of one load (``stamp``: the path as given and absolute, the
+    file's size and modification time)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        hand = _from_mjcf(stamp[0], fingertips, root, name)
+    return hand, tuple((str(w.message), w.category) for w in caught)
+
+
+def _from_mjcf(path, fingertips, root, name) -> Hand:
     m = _load(path)
     d = mujoco.MjData(m)
     kids = _children(m)

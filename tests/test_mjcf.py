@@ -207,6 +207,32 @@ def test_shadow_registry_and_warning():
         "robot0:WRJ1", "robot0:WRJ0"}
 
 
+def test_loads_are_cached_per_unchanged_file(tmp_path):
+    """A second load of one unchanged file with the same arguments returns the same hand and
+    repeats the load's warnings; other arguments or a changed file (new size or time) load
+    again."""
+    def load_warned(*args, **kw):
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always")
+            hand = mjcf.from_mjcf(*args, **kw)
+        return hand, [str(w.message) for w in said]
+
+    shadow, said = load_warned(shadow_model_path())
+    again, said_again = load_warned(shadow_model_path())
+    assert again is shadow and said_again == said and any("held fixed" in m for m in said)
+    path = tmp_path / "coupled.xml"
+    path.write_text(COUPLED_XML)
+    a = mjcf.from_mjcf(path)
+    assert mjcf.from_mjcf(path) is a
+    assert mjcf.from_mjcf(path, name="other").info.name == "other"
+    stat = os.stat(path)
+    path.write_text(COUPLED_XML.replace('model="coupled"', 'model="changed"'))
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    b = mjcf.from_mjcf(path)
+    assert b is not a
+    np.testing.assert_array_equal(np.asarray(b.lower), np.asarray(a.lower))
+
+
 # ----------------------------------------------------------------------------- kinematics
 
 
