@@ -368,12 +368,7 @@ def _palm_clearance(planes, x):
                 row = known[p, k]
                 if not row[:3].any():
                     continue  # a padding row never bounds the solid
-                val = None
-                for i in range(3):
-                    c = float(row[i])
-                    term = None if c == 0.0 else (x[i] if c == 1.0 else c * x[i])
-                    if term is not None:
-                        val = term if val is None else val + term
+                val = _static_dot(row[:3], x)
                 if row[3] != 0.0:
                     val = val - float(row[3])
             else:
