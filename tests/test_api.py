@@ -39,7 +39,6 @@ EXPORTS = {
 # The README's grasp search, verbatim (README.md shows this block).
 SNIPPET = '''\
 import jax
-import numpy as np
 import jaxgrasp
 
 hand = jaxgrasp.salisbury_hand()

@@ -222,13 +222,13 @@ def test_loads_are_cached_per_unchanged_file(tmp_path):
     assert again is shadow and said_again == said and any("held fixed" in m for m in said)
     path = tmp_path / "coupled.xml"
     path.write_text(COUPLED_XML)
-    a = mjcf.from_mjcf(path)
-    assert mjcf.from_mjcf(path) is a
-    assert mjcf.from_mjcf(path, name="other").info.name == "other"
+    a, _ = load_warned(path)
+    assert load_warned(path)[0] is a
+    assert load_warned(path, name="other")[0].info.name == "other"
     stat = os.stat(path)
     path.write_text(COUPLED_XML.replace('model="coupled"', 'model="changed"'))
     os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
-    b = mjcf.from_mjcf(path)
+    b, _ = load_warned(path)
     assert b is not a
     np.testing.assert_array_equal(np.asarray(b.lower), np.asarray(a.lower))
 
