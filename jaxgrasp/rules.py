@@ -10,6 +10,7 @@ trivially (not applicable) for a hand that declares none.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -294,10 +295,7 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     # [J * F] per component, index u = jj * F + f (finger-major pairs from collision_pairs
     # use u = f * J + jj)
     f_count = hand.num_fingers
-    flat = lambda per_joint: tuple(jnp.concatenate([jnp.broadcast_to(p[c], _batch(p[c], f_count))
-                                                    for p in per_joint], axis=-1)
-                                   for c in range(3))
-    s_all, e_all = flat(starts), flat(ends)
+    s_all, e_all = _flat(starts, f_count), _flat(ends, f_count)
     tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
     col = lambda u: (u % j) * f_count + u // j
 
@@ -338,6 +336,13 @@ def _runs(idx) -> list[tuple[int, int]]:
         else:
             runs.append((i, i + 1))
     return runs
+
+
+def _flat(per_joint, f_count):
+    """Per component the ``[..., J F]`` concatenation of per-joint ``[..., F]`` components,
+    index ``j F + f``."""
+    return tuple(jnp.concatenate([jnp.broadcast_to(p[c], _batch(p[c], f_count))
+                                  for p in per_joint], axis=-1) for c in range(3))
 
 
 def _batch(x, f_count):
@@ -468,8 +473,7 @@ def _palm_ok_batched(ctx: GraspContext, planes: np.ndarray, ends, exempt) -> jax
     runs = _runs([j * f_count + f for j in range(j_count) for f in range(f_count)
                   if f * j_count + j not in exempt])
     pts = tuple(jnp.concatenate([x[..., a:b] for a, b in runs], axis=-1)
-                for x in (jnp.concatenate([jnp.broadcast_to(e[c], _batch(e[c], f_count))
-                                           for e in ends], axis=-1) for c in range(3)))
+                for x in _flat(ends, f_count))
     tips = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in _tips(ctx))
     rows = [(p, k) for p in range(planes.shape[0]) for k in range(planes.shape[1])
             if planes[p, k, :3].any()]  # padding rows never bound a solid
@@ -496,17 +500,9 @@ def _palm_ok_batched(ctx: GraspContext, planes: np.ndarray, ends, exempt) -> jax
         return list(out.values())
 
     # the smallest clearance over the solids first, then one reduction over the points
-    links_ok = jnp.all(_minimum(clearance(pts)) >= ctx.params.palm_clearance)
-    tips_ok = jnp.all(_minimum(clearance(tips)) >= ctx.hand.fingertip_radius)
+    links_ok = jnp.all(functools.reduce(jnp.minimum, clearance(pts)) >= ctx.params.palm_clearance)
+    tips_ok = jnp.all(functools.reduce(jnp.minimum, clearance(tips)) >= ctx.hand.fingertip_radius)
     return links_ok & tips_ok
-
-
-def _minimum(values):
-    """The elementwise minimum of a list of arrays."""
-    out = values[0]
-    for v in values[1:]:
-        out = jnp.minimum(out, v)
-    return out
 
 
 def _static_dot(n: np.ndarray, x):
