@@ -318,6 +318,34 @@ def test_allegro_fingertips_where_the_model_says():
             assert d.ctrl[a] == pytest.approx(np.clip(d.qpos[m.jnt_qposadr[j]], lo_c, hi_c))
 
 
+@needs_allegro
+def test_fingertip_bodies_take_the_geoms_welded_below_them():
+    """``from_mjcf`` names the Allegro fingertips by their distal bodies (``ff_distal``),
+    whose fingertip capsule sits on a child body without a joint (``ff_tip``): the hold
+    test's fingertip geoms are the distal body's rigid part, the capsule that carries the
+    fingertip sphere among them (its far end-cap centre at the fingertip)."""
+    from jaxgrasp.kinematics import forward_kinematics
+    from jaxgrasp.mjcf import from_mjcf
+
+    hand = from_mjcf(str(ALLEGRO))
+    assert hand.info.fingertip_names[0] == "ff_distal"
+    m = P.model_from_hand(hand)
+    sc = P._scene_index(m, P.hand_desc(hand))
+    q = (np.asarray(hand.lower) + np.asarray(hand.upper)) / 2
+    d = P.posed_data(m, hand, q)
+    t, r = P.root_pose(m, d, hand)
+    kin = forward_kinematics(hand, q.astype(np.float32))
+    for f, finger in enumerate(sc.fingers):
+        bodies = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])
+                  for g in finger.tip_geoms}
+        assert bodies == {hand.info.fingertip_names[f], hand.info.fingertip_names[f][:3]
+                          + "tip"}
+        caps = [g for g in finger.tip_geoms if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+        half = m.geom_size[caps[0], 1] * d.geom_xmat[caps[0]].reshape(3, 3)[:, 2]
+        ends = [r.T @ (d.geom_xpos[caps[0]] + s * half - t) / IN for s in (1, -1)]
+        assert min(np.linalg.norm(e - np.asarray(kin.fingertips[f])) for e in ends) < 1e-3
+
+
 ALLEGRO_CLOSED = np.array([[0.0, 0.9, 0.5, 0.4], [0.0, 0.9, 0.5, 0.4], [0.0, 0.9, 0.5, 0.4],
                            [1.2, 0.5, 0.3, 0.3]])
 

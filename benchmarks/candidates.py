@@ -1,0 +1,227 @@
+"""Candidate grasps that hold: ``jaxgrasp.run --candidates K`` over many cases and seeds.
+
+    python -m benchmarks.candidates [--hand NAME_OR_MJCF] [--objective hold] [--candidates 32]
+        [--candidate-distance 0.2] [--wrist fixed|free] [--seeds 4] [--presets ...]
+        [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
+        [--population 400] [--restarts 1] [--processes N] [--json FILE]
+
+For every case (the cases of :mod:`benchmarks.quality`: presets, random boxes, primitives,
+meshes) and seed it runs ONE search as ``python -m jaxgrasp.run --candidates K`` does
+(:func:`jaxgrasp.search.run_archived`: the population merged into an archive of distinct
+grasps every chunk), takes the best ``K`` distinct candidates
+(:func:`jaxgrasp.search.candidate_grasps`) and hold-tests each in MuJoCo on a process pool.
+Per search it records:
+
+* ``best holds``: the grasp the CLI reports (the highest-ranked candidate that holds) holds,
+  i.e. at least one candidate holds; ``top holds``: the highest-ranked candidate holds (what
+  a run without candidates would report);
+* ``holding``: how many of the ``K`` candidates hold (distinct by construction: pairwise more
+  than ``--candidate-distance`` apart in some gene);
+* times: the search (compilation excluded, measured with JAX's monitoring events), its
+  compilation, and the hold tests; ``held/s`` = holding candidates per second of search plus
+  hold tests.
+
+Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a JSON file of
+every candidate's record (:func:`jaxgrasp.config.candidate_record`) with the machine, versions
+and settings: ``--json FILE``, by default ``benchmarks/results/candidates[-HAND]_<device>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import sys
+import time
+
+from benchmarks import common
+from benchmarks.quality import (
+    BOX_SEED,
+    PRESET_NAMES,
+    _CompileTimer,
+    _config,
+    _persistent_cache,
+    mesh_cases,
+    preset_cases,
+    random_boxes,
+    shape_cases,
+    wilson,
+)
+
+COLUMNS = ("case", "searches", "candidates", "best holds %", "top holds %",
+           "holding per search", "search s", "compile s", "hold tests s", "held/s")
+
+
+def run_case(case: dict, seed: int, settings: dict) -> dict:
+    """One search of ``case`` with ``jax.random.key(seed)``, its candidates and their hold
+    tests: a record of the numbers above."""
+    import jax
+
+    from jaxgrasp.config import candidate_record
+    from jaxgrasp.search import candidate_grasps, run_archived
+
+    cfg = _config(settings["objective"], case, settings)
+    k, dist = settings["candidates"], settings["candidate_distance"]
+    cfg = dataclasses.replace(cfg, wrist=settings["wrist"], candidates=k,
+                              candidate_distance=dist, restarts=settings["restarts"], seed=seed)
+    _, problem, _, search = common.grasp_setup(cfg)
+    with _CompileTimer() as ct:
+        t = time.perf_counter()
+        state, archive = run_archived(search, jax.random.key(seed), cfg.chunk, k, dist,
+                                      cfg.restarts)
+        wall = time.perf_counter() - t
+    t = time.perf_counter()
+    found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
+                             archive=archive)
+    phys = time.perf_counter() - t
+    holds = [bool(c.get("holds")) for c in found]
+    return dict(case=case["name"], seed=seed, candidates=len(found), holding=sum(holds),
+                best_holds=any(holds), top_holds=bool(holds and holds[0]),
+                best_rank=next((i for i, h in enumerate(holds) if h), None),
+                search_s=max(wall - ct.total, 0.0), compile_s=ct.total, physics_s=phys,
+                records=[candidate_record(problem, c) for c in found])
+
+
+def summarize(runs: list[dict]) -> dict:
+    n = len(runs)
+    best = sum(r["best_holds"] for r in runs)
+    top = sum(r["top_holds"] for r in runs)
+    work = sum(r["search_s"] + r["physics_s"] for r in runs)
+    held = sum(r["holding"] for r in runs)
+    return dict(searches=n, candidates=sum(r["candidates"] for r in runs),
+                best_holds=best / n if n else float("nan"), best_holds_ci95=wilson(best, n),
+                top_holds=top / n if n else float("nan"), top_holds_ci95=wilson(top, n),
+                holding_mean=held / n if n else float("nan"),
+                holding_min=min((r["holding"] for r in runs), default=0),
+                search_s=sum(r["search_s"] for r in runs) / max(n, 1),
+                compile_s=sum(r["compile_s"] for r in runs),
+                physics_s=sum(r["physics_s"] for r in runs) / max(n, 1),
+                held_per_s=held / work if work > 0 else float("nan"))
+
+
+def _row(name: str, s: dict) -> list[str]:
+    ci = s["best_holds_ci95"]
+    return [name, str(s["searches"]), str(s["candidates"]),
+            f"{100 * s['best_holds']:.0f} (CI {100 * ci[0]:.0f}–{100 * ci[1]:.0f})",
+            f"{100 * s['top_holds']:.0f}", f"{s['holding_mean']:.1f} (min {s['holding_min']})",
+            f"{s['search_s']:.1f}", f"{s['compile_s']:.0f}", f"{s['physics_s']:.1f}",
+            f"{s['held_per_s']:.3g}"]
+
+
+def format_table(rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(COLUMNS) + " |",
+             "|" + "|".join(["---"] + ["--:"] * (len(COLUMNS) - 1)) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.candidates",
+                                description="Hold rate of the grasp jaxgrasp.run --candidates K "
+                                "reports, and distinct holding candidates per search.")
+    p.add_argument("--hand", default="salisbury", help="a hand name or an MJCF file")
+    p.add_argument("--objective", default="hold", help="the objective (default hold)")
+    p.add_argument("--candidates", type=int, default=32, metavar="K",
+                   help="candidates per search (default 32)")
+    p.add_argument("--candidate-distance", type=float, default=0.2,
+                   help="least gene difference between candidates, rad / in (default 0.2)")
+    p.add_argument("--wrist", choices=("fixed", "free"), default="fixed")
+    p.add_argument("--presets", default=",".join(PRESET_NAMES),
+                   help="comma-separated presets ('' for none; default all three)")
+    p.add_argument("--random-boxes", type=int, default=4, help="random boxes (default 4)")
+    p.add_argument("--box-seed", type=int, default=BOX_SEED)
+    p.add_argument("--shapes", default="", help="comma-separated primitive kinds to add")
+    p.add_argument("--meshes", nargs="*", default=[], metavar="PATH",
+                   help="mesh files or folders (metres) to add as cases")
+    p.add_argument("--seeds", type=int, default=4, help="searches per case (default 4)")
+    p.add_argument("--generations", type=int, default=5000)
+    p.add_argument("--population", type=int, default=400)
+    p.add_argument("--restarts", type=int, default=1, help="searches per run (default 1)")
+    p.add_argument("--processes", type=int, default=os.cpu_count() or 1,
+                   help="hold-test pool size (default: the CPU count)")
+    p.add_argument("--json", metavar="FILE", help="where to write every candidate's numbers")
+    return p
+
+
+def main(argv=None) -> int:
+    from jaxgrasp.config import ConfigError
+    from jaxgrasp.objectives import OBJECTIVES
+
+    args = parser().parse_args(argv)
+    if args.objective not in OBJECTIVES:
+        print(f"benchmarks.candidates: error: unknown objective {args.objective!r}; "
+              f"objectives: {', '.join(OBJECTIVES)}", file=sys.stderr)
+        return 2
+    for name in ("candidates", "seeds", "generations", "restarts"):
+        if getattr(args, name) < 1:
+            print(f"benchmarks.candidates: error: --{name} must be >= 1", file=sys.stderr)
+            return 2
+    presets = [p.strip() for p in args.presets.split(",") if p.strip()]
+    shapes = [s.strip() for s in args.shapes.split(",") if s.strip()]
+    try:
+        cases = (preset_cases(presets) + random_boxes(args.random_boxes, args.box_seed)
+                 + shape_cases(shapes) + mesh_cases(args.meshes))
+    except KeyError as e:
+        print(f"benchmarks.candidates: error: unknown preset or shape {e}", file=sys.stderr)
+        return 2
+    if not cases:
+        print("benchmarks.candidates: error: no cases", file=sys.stderr)
+        return 2
+    settings = dict(hand=args.hand, objective=args.objective, candidates=args.candidates,
+                    candidate_distance=args.candidate_distance, wrist=args.wrist,
+                    generations=args.generations, population=args.population,
+                    restarts=args.restarts, processes=max(1, args.processes),
+                    seeds=args.seeds, sphere_radius=None, max_penetration=None)
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    t0 = time.perf_counter()
+    info = common.machine_info()
+    hand = os.path.splitext(os.path.basename(args.hand))[0]
+    path = args.json or common.result_path(
+        "candidates", *([] if hand == "salisbury" else [hand]))
+    runs: list[dict] = []
+
+    def tables():
+        per_case = {c["name"]: summarize([r for r in runs if r["case"] == c["name"]])
+                    for c in cases if any(r["case"] == c["name"] for r in runs)}
+        pooled = summarize(runs)
+        rows = [_row(n, s) for n, s in per_case.items()] + [_row("**all (pooled)**", pooled)]
+        return per_case, pooled, format_table(rows)
+
+    def write(complete: bool):  # after every search: an interrupted run keeps what it measured
+        per_case, pooled, table = tables()
+        common.write_json(path, dict(
+            benchmark="benchmarks.candidates", complete=complete, started_utc=started,
+            finished_utc=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            total_wall_s=time.perf_counter() - t0,
+            argv=list(sys.argv[1:] if argv is None else argv), machine=info,
+            versions=common.package_versions(), settings=settings, cases=cases,
+            summary=dict(per_case=per_case, pooled=pooled), table_markdown=table, runs=runs))
+
+    try:
+        with _persistent_cache():  # the searches of equal shapes share one compilation
+            for case in cases:
+                for seed in range(args.seeds):
+                    r = run_case(case, seed, settings)
+                    runs.append(r)
+                    write(complete=False)
+                    print(f"{case['name']} seed {seed}: {r['holding']}/{r['candidates']} hold, "
+                          f"search {r['search_s']:.1f} s (+{r['compile_s']:.0f} s compiling), "
+                          f"hold tests {r['physics_s']:.1f} s", file=sys.stderr, flush=True)
+    except (ConfigError, ValueError) as e:
+        print(f"benchmarks.candidates: error: {e}", file=sys.stderr)
+        return 2
+    write(complete=True)
+    print(f"jaxgrasp candidates: hand {args.hand}, objective {args.objective}, wrist "
+          f"{args.wrist}, {args.candidates} candidates (distance {args.candidate_distance:g}), "
+          f"population {args.population} x {args.generations} generations, restarts "
+          f"{args.restarts}, {args.seeds} seeds x {len(cases)} cases\n")
+    print(tables()[2])
+    print(f"\nmachine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax devices "
+          f"{', '.join(info['devices'])}; {settings['processes']} hold-test processes; "
+          f"total {time.perf_counter() - t0:.0f} s")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
