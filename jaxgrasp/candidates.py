@@ -6,11 +6,16 @@ many good grasps, most of them near copies of the best.  :func:`distinct_top_k` 
 engine ranks (feasible first, then by fitness) and taken greedily, each one only when it is
 farther than ``min_distance`` from every one already taken.
 
-The distance between two grasps (:func:`grasp_distance`) is the largest difference of any one
-searched gene measured in that gene's unit: a joint angle in radians, and (with a free wrist)
-the palm position in inches divided by ``length_scale`` and the palm orientation as the angle
-of the rotation between the two (rad).  One number with one meaning: "some joint, or the palm,
-is at least this far apart".
+Two distances:
+
+* :func:`layout_distance`, what the search's candidates use (:mod:`jaxgrasp.search`): two
+  grasps differ where they touch the object. Their contact layouts
+  (:meth:`GraspProblem.contact_layout <jaxgrasp.problem.GraspProblem.contact_layout>`: which
+  fingertips touch, and where each fingertip is in the object's frame) are infinitely far
+  apart when different fingers touch, else as far apart as the largest displacement of a
+  touching fingertip (in).  A finger that touches in neither grasp does not count: grasps
+  that differ only in an idle finger's joints hold or slip alike in physics.
+* :func:`grasp_distance`, over the genes themselves: the largest difference of any one gene.
 
 A search's population converges: at the end most of its members are copies of one grasp.
 :class:`Archive` keeps the distinct good grasps it passed on the way: after every chunk of
@@ -27,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["Archive", "archive_update", "empty_archive", "grasp_distance", "distinct_top_k",
-           "ranking"]
+           "layout_distance", "ranking"]
 
 
 def ranking(fitness, feasible, maximize: bool = True) -> np.ndarray:
@@ -49,9 +54,26 @@ def grasp_distance(a, b, angle_genes: Sequence[int] | slice | None = None) -> np
     return d.max(axis=-1) if d.shape[-1] else np.zeros(d.shape[:-1])
 
 
+def layout_distance(a, b) -> np.ndarray:
+    """The distance between contact layouts ``a [..., 4 F]`` and ``b [..., 4 F]`` (flat
+    :meth:`~jaxgrasp.problem.GraspProblem.contact_layout`: per finger touching 0/1, then the
+    fingertip centre, in): ``inf`` where different fingers touch, else the largest
+    fingertip displacement among the touching ones (every finger's when none touches), in.
+    ``[...]``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    a = a.reshape(*a.shape[:-1], -1, 4)
+    b = b.reshape(*b.shape[:-1], -1, 4)
+    touch_a, touch_b = a[..., 0] > 0.5, b[..., 0] > 0.5
+    move = np.sqrt(np.sum((a[..., 1:] - b[..., 1:]) ** 2, axis=-1))   # [..., F]
+    counted = touch_a | touch_b
+    counted = counted | ~np.any(counted, axis=-1, keepdims=True)
+    d = np.max(np.where(counted, move, 0.0), axis=-1)
+    return np.where(np.any(touch_a != touch_b, axis=-1), np.inf, d)
+
+
 def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2,
                    distance=grasp_distance, maximize: bool = True,
-                   feasible_only: bool = True) -> np.ndarray:
+                   feasible_only: bool = True, descriptors=None) -> np.ndarray:
     """Indices of the best ``k`` genomes that differ pairwise by more than ``min_distance``.
 
     Args:
@@ -60,15 +82,18 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         k: how many to return at most (>= 1).
         min_distance: the smallest distance between two candidates (the unit of
             ``distance``; :func:`grasp_distance`: rad).
-        distance: ``distance(genomes [M, D], genome [D]) -> [M]``.
+        distance: ``distance(rows [M, E], row [E]) -> [M]`` over the rows of
+            ``descriptors``.
         feasible_only: leave out infeasible genomes (default).
+        descriptors: ``[N, E]`` what ``distance`` compares (default the genomes; e.g. the
+            contact layouts, with :func:`layout_distance`).
 
     Returns:
         ``[k' <= k]`` int indices into ``genomes``, best first.
     """
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
-    g = np.asarray(genomes, np.float64)
+    g = np.asarray(genomes if descriptors is None else descriptors, np.float64)
     g = g.reshape(g.shape[0], -1)
     order = ranking(fitness, feasible, maximize)
     if feasible_only:
@@ -99,13 +124,17 @@ def empty_archive(num_genes: int) -> Archive:
 
 
 def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
-                   min_distance: float = 0.2, maximize: bool = True) -> Archive:
+                   min_distance: float = 0.2, maximize: bool = True, describe=None,
+                   distance=grasp_distance) -> Archive:
     """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
     ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
-    (:func:`distinct_top_k`); the archive's members come first, so ties keep the older one."""
+    (:func:`distinct_top_k`, ``distance`` over ``describe(genomes [M, D]) -> [M, E]``,
+    default the genomes); the archive's members come first, so ties keep the older one."""
     d = archive.genomes.shape[-1]
     g = np.concatenate([archive.genomes, np.asarray(genomes, np.float64).reshape(-1, d)])
     f = np.concatenate([archive.fitness, np.asarray(fitness, np.float64).reshape(-1)])
     ok = np.concatenate([archive.feasible, np.asarray(feasible, bool).reshape(-1)])
-    keep = distinct_top_k(g, f, ok, capacity, min_distance, maximize=maximize)
+    desc = None if describe is None else describe(g)
+    keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,
+                          maximize=maximize, descriptors=desc)
     return Archive(g[keep], f[keep], ok[keep])

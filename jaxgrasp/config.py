@@ -101,7 +101,7 @@ class RunConfig:
     # K > 0: the best K distinct grasps of the final population(s), each hold-tested; the
     # reported grasp is the best one that holds
     candidates: int = 0
-    candidate_distance: float = 0.2  # rad (joints, wrist rotation) and in (wrist position)
+    candidate_distance: float = 0.2  # in: a touching fingertip moved (candidates.layout_distance)
 
     def search_table(self) -> dict:
         """The ``[search]`` table (:data:`SEARCH_KEYS`). ``restarts`` only when > 1 and
@@ -347,14 +347,19 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
 
 
 def candidate_record(problem, candidate: dict) -> dict:
-    """One entry of result.json's ``candidates``: rank, joints, wrist, fitness, components,
-    Q1 and the hold test's verdict of a :func:`~jaxgrasp.search.candidate_grasps` grasp."""
+    """One entry of result.json's ``candidates``: rank, joints, wrist, the contact layout
+    (``touching`` per finger, ``fingertips_in_object`` [F][3] in the object's frame, in),
+    fitness, components, Q1 and the hold test's verdict of a
+    :func:`~jaxgrasp.search.candidate_grasps` grasp."""
     from jaxgrasp.hands import joint_mapping
 
     r = candidate["report"]
     q, _ = problem.pose(candidate["genome"])
+    layout = np.asarray(problem.contact_layout(candidate["genome"]), np.float64)
     out = {"rank": candidate["rank"], "joint_angles": r["joint_angles"],
            "joints": joint_mapping(problem.hand, q), "wrist": r.get("wrist"),
+           "touching": (layout[:, 0] > 0.5).tolist(),
+           "fingertips_in_object": layout[:, 1:].tolist(),
            "fitness": r["fitness"], "feasible": r["feasible"], "components": r["components"],
            "q1": r["quality"]["epsilon"], "force_closure": r["quality"]["force_closure"]}
     if "physics" in candidate:

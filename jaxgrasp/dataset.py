@@ -63,7 +63,8 @@ def parser() -> argparse.ArgumentParser:
     add("--restarts", type=int, default=4, help="searches per object, run together (default 4)")
     add("--seed", type=int, default=0, help="added to each object's own seed")
     add("--candidate-distance", type=float, default=0.2,
-        help="least difference between two grasps (rad / in, default 0.2)")
+        help="least fingertip displacement between two grasps touching with the same "
+        "fingers, in (default 0.2)")
     add("--objective", default="paper")
     add("--processes", type=int, default=None, help="hold-test processes (default: CPU count)")
     add("--no-progress", action="store_true")

@@ -196,6 +196,20 @@ class GraspProblem:
         q, obj = self.pose(q, obj)
         return fit.make_context(self.hand, q, obj, self.params if params is None else params)
 
+    def contact_layout(self, genome, obj=None) -> jax.Array:
+        """``[F, 4]`` where a grasp touches: per fingertip 1.0 if its sphere touches the
+        object (:func:`jaxgrasp.metrics.grasp_contacts`) else 0.0, then its centre in the
+        object's own frame (in; the frame of the object's ``pose()``, or its ``position`` and
+        ``rotation``), so a free wrist's palm pose shows in it. Candidates are distinct when
+        their layouts are (:func:`jaxgrasp.candidates.layout_distance`)."""
+        q, seen = self.pose(genome, obj)
+        ctx = fit.make_context(self.hand, q, seen, self.params)
+        _, _, active, _ = metrics.grasp_contacts(ctx)
+        position, rotation = (seen.pose() if hasattr(seen, "pose")
+                              else (seen.position, seen.rotation))
+        local = (ctx.kin.fingertips - position) @ jnp.asarray(rotation, jnp.float32)
+        return jnp.concatenate([active[:, None].astype(jnp.float32), local], axis=-1)
+
     def fitness(self, q: jax.Array, obj=None, params=None):
         """``(value, feasible)`` of one genome: the function the engine vmaps.
 

@@ -71,8 +71,9 @@ def parser() -> argparse.ArgumentParser:
         "(default); free: the palm's pose is searched too")
     add("--candidates", type=int, metavar="K", help="report the best K distinct grasps, each "
         "hold-tested in MuJoCo; the best one that holds is the result (needs mujoco)")
-    add("--candidate-distance", type=float, metavar="D", help="the least difference between "
-        "two candidates in some joint (rad) or wrist gene (in, rad) (default 0.2)")
+    add("--candidate-distance", type=float, metavar="D", help="the least displacement of a "
+        "touching fingertip between two candidates touching with the same fingers, in "
+        "(default 0.2)")
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     add("--sphere-radius", type=float,
@@ -173,7 +174,7 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, archive=Non
                 for k in history:  # [n], or [K, n] for restarts: stored per generation
                     history[k].extend(np.asarray(getattr(chunk, k)).T.tolist())
                 if cfg.candidates:
-                    archive = archive_state(archive, state, ARCHIVE_PER_CANDIDATE
+                    archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE
                                             * cfg.candidates, cfg.candidate_distance)
                 if checkpoint_dir:
                     save_checkpoint(checkpoint_dir, cfg, state, history,

@@ -95,6 +95,25 @@ class GraspSearch(GeneticSearch):
         return super().run(key, self.check_generations(num_generations, state), *args,
                            state=state)
 
+    @functools.cached_property
+    def _layouts(self) -> Callable:
+        layout = lambda flat: self.problem.contact_layout(self.genome(flat)).reshape(-1)
+        return jax.jit(jax.vmap(layout))
+
+    def contact_layouts(self, genomes) -> np.ndarray:
+        """``[N, 4 F]`` the flat contact layouts
+        (:meth:`~jaxgrasp.problem.GraspProblem.contact_layout`) of flat genomes ``[N, D]``
+        with the bound object, as host arrays. The rows are padded to a power of two, so an
+        archive that grows from chunk to chunk compiles a few programs, not one per size."""
+        flat = np.asarray(genomes, np.float32)
+        n = flat.shape[0]
+        if n == 0:
+            return np.zeros((0, 4 * self.problem.genome_shape[0]), np.float32)
+        flat = flat.reshape(n, -1)
+        padded = np.zeros((max(1, 1 << (n - 1).bit_length()), flat.shape[1]), np.float32)
+        padded[:n] = flat
+        return np.asarray(self._layouts(jnp.asarray(padded)))[:n]
+
     def compile_run(self, key: jax.Array, num_generations: int | None = None, *args,
                     state: EvolutionState | None = None) -> Callable:
         """:meth:`GeneticSearch.compile_run`, ``num_generations`` checked as in :meth:`run`."""
@@ -196,15 +215,19 @@ def state_members(state: EvolutionState) -> tuple[np.ndarray, np.ndarray, np.nda
             cat((state.feasible, ()), (state.best_feasible, ())))
 
 
-def archive_state(archive, state: EvolutionState, capacity: int, min_distance: float = 0.2):
+def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity: int,
+                  min_distance: float = 0.2):
     """``archive`` (:class:`jaxgrasp.candidates.Archive`; None: an empty one) with the members
-    of ``state`` merged in (:func:`jaxgrasp.candidates.archive_update`)."""
-    from jaxgrasp.candidates import archive_update, empty_archive
+    of ``state`` merged in (:func:`jaxgrasp.candidates.archive_update`), distinct by their
+    contact layouts (:meth:`GraspSearch.contact_layouts`,
+    :func:`jaxgrasp.candidates.layout_distance`; ``min_distance`` in inches)."""
+    from jaxgrasp.candidates import archive_update, empty_archive, layout_distance
 
     genomes, fitness, feasible = state_members(state)
     if archive is None:
         archive = empty_archive(genomes.shape[-1])
-    return archive_update(archive, genomes, fitness, feasible, capacity, min_distance)
+    return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
+                          describe=search.contact_layouts, distance=layout_distance)
 
 
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
@@ -217,15 +240,16 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     The members of ``state``'s population (a batched state of restarts: all their
     populations, and every restart's best) and of ``archive`` (the distinct grasps kept
     during the run, :func:`archive_state`) are ranked as the engine ranks and taken greedily
-    when farther than ``min_distance`` from every one taken
-    (:func:`jaxgrasp.candidates.distinct_top_k`: the largest difference of one gene, rad for
-    joints, in and rad for the wrist genes).  Each dict: ``genome`` (the pytree), ``rank``,
-    the problem's ``report`` of it, and with ``validate`` the hold test's ``physics``
-    (:func:`jaxgrasp.physics.validate_many`, a process per CPU core; ``config`` a
-    ``ValidationConfig``) and ``holds``.
+    when farther than ``min_distance`` (in) from every one taken
+    (:func:`jaxgrasp.candidates.distinct_top_k` over the contact layouts,
+    :func:`jaxgrasp.candidates.layout_distance`: other fingers touching, or a touching
+    fingertip elsewhere on the object by more than ``min_distance``).  Each dict:
+    ``genome`` (the pytree), ``rank``, the problem's ``report`` of it, and with ``validate``
+    the hold test's ``physics`` (:func:`jaxgrasp.physics.validate_many`, a process per CPU
+    core; ``config`` a ``ValidationConfig``) and ``holds``.
     """
     problem = search.problem
-    chosen = archive_state(archive, state, k, min_distance)  # the same rule as the archive's
+    chosen = archive_state(search, archive, state, k, min_distance)  # the archive's rule
     out = []
     for rank, flat in enumerate(chosen.genomes):
         genome = search.genome(jnp.asarray(flat, jnp.float32))
@@ -254,7 +278,8 @@ def run_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
     (:func:`archive_state`): ``(final state, archive)``, for :func:`candidate_grasps`."""
     archive = None
     for state, _ in run_chunks(search, key, chunk, restarts=restarts):
-        archive = archive_state(archive, state, ARCHIVE_PER_CANDIDATE * k, min_distance)
+        archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
+                                min_distance)
     return state, archive
 
 

@@ -92,3 +92,26 @@ def test_fitness_cases_smallest_setting(tmp_path):
         # the initial population, then two offspring sets a generation
         assert r["search_evaluations"] > 2 * r["search_population"]
         assert r["search_evals_per_s"] > 0
+
+
+def test_candidates_smallest_setting(tmp_path):
+    """``benchmarks.candidates`` at its smallest: per search the candidates, those that hold
+    and the reported best's verdict agree with the candidate records it writes."""
+    from benchmarks import candidates
+
+    out = tmp_path / "c.json"
+    assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
+                            "--generations", "2", "--population", "16", "--candidates", "3",
+                            "--processes", "1", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0, 1]
+    for r in doc["runs"]:
+        holds = [c["holds"] for c in r["records"]]
+        assert 1 <= r["candidates"] == len(holds) <= 3
+        assert r["holding"] == sum(holds) and r["best_holds"] == any(holds)
+        assert r["top_holds"] == holds[0]
+        assert r["search_s"] > 0 and r["physics_s"] > 0
+    pooled = doc["summary"]["pooled"]
+    assert pooled["searches"] == 2
+    assert pooled["best_holds"] == sum(r["best_holds"] for r in doc["runs"]) / 2
+    assert candidates.main(["--candidates", "0", "--json", str(out)]) == 2

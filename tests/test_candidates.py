@@ -11,6 +11,7 @@ from jaxgrasp.candidates import (
     distinct_top_k,
     empty_archive,
     grasp_distance,
+    layout_distance,
     ranking,
 )
 
@@ -77,6 +78,78 @@ def test_archive_keeps_the_best_distinct_members_and_older_ties():
     np.testing.assert_array_equal(b.genomes, [[0.0, 0.0]])
 
 
+def _layout(touch, tips):
+    return np.concatenate([np.asarray(touch, float)[:, None], np.asarray(tips, float)],
+                          axis=1).ravel()
+
+
+def test_layout_distance_counts_only_touching_fingers():
+    tips = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    moved = tips + np.array([[0.3, 0.0, 0.0], [0.0, 0.1, 0.0], [5.0, 0.0, 0.0]])
+    a = _layout([1, 1, 0], tips)
+    # the idle third finger moved 5 in: not counted; the first moved 0.3 in
+    assert layout_distance(a, _layout([1, 1, 0], moved)) == pytest.approx(0.3)
+    assert layout_distance(a, _layout([1, 0, 0], tips)) == np.inf  # other fingers touch
+    assert layout_distance(_layout([0, 0, 0], tips), _layout([0, 0, 0], moved)) == 5.0
+    # rows against one layout, as distinct_top_k calls it
+    rows = np.stack([a, _layout([1, 1, 0], moved), _layout([0, 1, 0], tips)])
+    np.testing.assert_allclose(layout_distance(rows, a), [0.0, 0.3, np.inf])
+
+
+def test_distinct_top_k_over_layouts_keeps_one_of_grasps_that_differ_in_an_idle_finger():
+    rng = np.random.default_rng(0)
+    tips = rng.normal(size=(3, 3))
+    layouts = np.stack([_layout([1, 1, 0], tips + [[0, 0, 0], [0, 0, 0], [k, 0, 0]])
+                        for k in range(5)] + [_layout([1, 1, 1], tips)])
+    genomes = rng.normal(size=(6, 9))
+    idx = distinct_top_k(genomes, np.arange(6.0)[::-1], np.ones(6, bool), 6, 0.2,
+                         distance=layout_distance, descriptors=layouts)
+    assert idx.tolist() == [0, 5]
+    a = archive_update(empty_archive(9), genomes, np.arange(6.0)[::-1], np.ones(6, bool), 6,
+                       0.2, describe=lambda g: layouts[[int(np.flatnonzero(
+                           (genomes == row).all(1))[0]) for row in g]], distance=layout_distance)
+    np.testing.assert_array_equal(a.genomes, genomes[[0, 5]])
+
+
+def test_contact_layout_against_float64():
+    """``GraspProblem.contact_layout``: the fingertips in the box's frame and whether each
+    sphere touches the box, against a float64 computation from the same kinematics."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxgrasp import GraspProblem
+    from jaxgrasp.config import euler_to_matrix
+    from jaxgrasp.kinematics import forward_kinematics
+    from jaxgrasp.objects import Box
+
+    rot = euler_to_matrix([20.0, -35.0, 50.0])
+    box = Box([1.0, 2.0, 1.5], position=[0.1, -0.2, 2.8], rotation=rot)
+    problem = GraspProblem(obj=box)
+    rng = np.random.default_rng(1)
+    lo, hi = np.asarray(problem.hand.lower), np.asarray(problem.hand.upper)
+    q = (lo + (hi - lo) * rng.random((64, *lo.shape))).astype(np.float32)
+    layouts = np.asarray(jax.jit(jax.vmap(problem.contact_layout))(jnp.asarray(q)))
+    radius = np.asarray(problem.hand.fingertip_radius, np.float64)
+    touched = 0
+    for qi, lay in zip(q, layouts):
+        tips = np.asarray(forward_kinematics(problem.hand, qi).fingertips, np.float64)
+        local = (tips - np.asarray(box.position, np.float64)) @ rot
+        np.testing.assert_allclose(lay[:, 1:], local, atol=1e-5)
+        outside = np.maximum(np.abs(local) - np.asarray([0.5, 1.0, 0.75]), 0.0)
+        inside = np.min(np.asarray([0.5, 1.0, 0.75]) - np.abs(local), axis=-1)
+        sd = np.where(np.any(outside > 0, -1), np.linalg.norm(outside, axis=-1), -inside)
+        clear = np.abs(sd - radius) > 1e-4  # away from the touch threshold
+        np.testing.assert_array_equal((lay[:, 0] > 0.5)[clear], (sd <= radius)[clear])
+        touched += int(np.sum(lay[:, 0] > 0.5))
+    assert touched > 0
+    # the search's host-side batch (rows padded to a power of two) gives the same layouts
+    search = problem.search(population_size=8, generations=2)
+    flat = q.reshape(len(q), -1)
+    np.testing.assert_allclose(search.contact_layouts(flat[:5]), layouts[:5].reshape(5, -1),
+                               atol=1e-6)
+    assert search.contact_layouts(flat[:0]).shape == (0, 4 * layouts.shape[1])
+
+
 CLI_TINY = ["--preset", "small", "--population", "24", "--generations", "8", "--chunk", "4",
             "--no-progress", "--no-plots", "--compile-threads", "0"]
 
@@ -100,14 +173,9 @@ def test_cli_candidates_are_distinct_validated_and_previewed(wrist, tmp_path):
     for c in cands:
         assert isinstance(c["physics"]["success"], bool) and "directions" in c["physics"]
         assert np.isfinite(c["fitness"]) and c["joints"]
-    joints = np.array([[v for v in c["joints"].values()] for c in cands])
+    layouts = [_layout(c["touching"], c["fingertips_in_object"]) for c in cands]
     for i, j in itertools.combinations(range(len(cands)), 2):
-        d = np.abs(joints[i] - joints[j]).max()
-        if wrist == "free":  # the wrist genes: position (in) and rotation vector (rad)
-            w = [np.r_[cands[n]["wrist"]["position"], cands[n]["wrist"]["rotvec"]]
-                 for n in (i, j)]
-            d = max(d, np.abs(w[0] - w[1]).max())
-        assert d > 0.2 - 1e-5
+        assert layout_distance(layouts[i], layouts[j]) > 0.2 - 1e-5
     held = [c["physics"]["success"] for c in cands]
     assert r["best_candidate"] == (held.index(True) if any(held) else 0)
     assert r["candidates_holding"] == sum(held)
