@@ -22,8 +22,9 @@ Per search it records:
   hold tests.
 
 Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a JSON file of
-every candidate's record (:func:`jaxgrasp.config.candidate_record`) with the machine, versions
-and settings: ``--json FILE``, by default ``benchmarks/results/candidates[-HAND]_<device>.json``.
+every candidate's record (:func:`slim_record`) with the machine, versions and settings,
+written after every search: ``--json FILE``, by default
+``benchmarks/results/candidates[-HAND]_<device>.json``.
 """
 
 from __future__ import annotations
@@ -80,7 +81,17 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
                 best_holds=any(holds), top_holds=bool(holds and holds[0]),
                 best_rank=next((i for i, h in enumerate(holds) if h), None),
                 search_s=max(wall - ct.total, 0.0), compile_s=ct.total, physics_s=phys,
-                records=[candidate_record(problem, c) for c in found])
+                records=[slim_record(candidate_record(problem, c)) for c in found])
+
+
+def slim_record(rec: dict) -> dict:
+    """A candidate's record (:func:`jaxgrasp.config.candidate_record`) without what repeats
+    (joints by name, the fitness components, the hold test's per-direction detail)."""
+    phys = rec.get("physics") or {}
+    keep = ("success", "max_penetration_mm", "fingers_in_contact", "fingers_in_contact_grasp",
+            "squeeze_displacement", "stable")
+    return {**{k: v for k, v in rec.items() if k not in ("joints", "components", "physics")},
+            "physics": {k: phys[k] for k in keep if k in phys}}
 
 
 def summarize(runs: list[dict]) -> dict:

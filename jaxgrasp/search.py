@@ -244,16 +244,19 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     (:func:`jaxgrasp.candidates.distinct_top_k` over the contact layouts,
     :func:`jaxgrasp.candidates.layout_distance`: other fingers touching, or a touching
     fingertip elsewhere on the object by more than ``min_distance``).  Each dict:
-    ``genome`` (the pytree), ``rank``, the problem's ``report`` of it, and with ``validate``
+    ``genome`` (the pytree), ``rank``, the problem's ``report`` of it, its ``layout``
+    ``[F, 4]`` (:meth:`~jaxgrasp.problem.GraspProblem.contact_layout`), and with ``validate``
     the hold test's ``physics`` (:func:`jaxgrasp.physics.validate_many`, a process per CPU
     core; ``config`` a ``ValidationConfig``) and ``holds``.
     """
     problem = search.problem
     chosen = archive_state(search, archive, state, k, min_distance)  # the archive's rule
+    layouts = search.contact_layouts(chosen.genomes).reshape(len(chosen.fitness), -1, 4)
     out = []
-    for rank, flat in enumerate(chosen.genomes):
+    for rank, (flat, layout) in enumerate(zip(chosen.genomes, layouts)):
         genome = search.genome(jnp.asarray(flat, jnp.float32))
-        out.append({"rank": rank, "genome": genome, "report": problem.report(genome)})
+        out.append({"rank": rank, "genome": genome, "report": problem.report(genome),
+                    "layout": layout})
     if validate and out:
         from jaxgrasp.physics import validate_many
 

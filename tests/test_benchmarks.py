@@ -101,6 +101,7 @@ def test_candidates_smallest_setting(tmp_path):
 
     out = tmp_path / "c.json"
     assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
+                            "--objective", "paper",
                             "--generations", "2", "--population", "16", "--candidates", "3",
                             "--processes", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
