@@ -881,26 +881,19 @@ def _id(model, kind, name: str) -> int:
     return mujoco.mj_name2id(model, kind, name)
 
 
-def _subtree(model, body: int) -> set[int]:
+def _subtree(model, body: int, rigid: bool = False) -> set[int]:
+    """``body`` and its descendants; ``rigid``: only those reached without passing a joint
+    (welded to it)."""
     out = {body}
     for b in range(body + 1, model.nbody):  # bodies are numbered parents first
-        if model.body_parentid[b] in out:
-            out.add(b)
-    return out
-
-
-def _rigid_part(model, body: int) -> set[int]:
-    """``body`` and its descendants reached without passing a joint (welded to it)."""
-    out = {body}
-    for b in range(body + 1, model.nbody):  # bodies are numbered parents first
-        if model.body_parentid[b] in out and model.body_jntnum[b] == 0:
+        if model.body_parentid[b] in out and not (rigid and model.body_jntnum[b]):
             out.add(b)
     return out
 
 
 def _tip_geoms(model, name: str, collide: set[int]) -> tuple[list[int], int]:
     """(collision geoms, body) of a fingertip named as a geom, a site or a body; a site's or
-    body's geoms are those of its body's rigid part (:func:`_rigid_part`), where
+    body's geoms are those of its body's rigid part (:func:`_subtree`), where
     :func:`jaxgrasp.mjcf.from_mjcf` finds the fingertip."""
     g = _id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
     if g >= 0:
@@ -909,7 +902,7 @@ def _tip_geoms(model, name: str, collide: set[int]) -> tuple[list[int], int]:
     b = int(model.site_bodyid[s]) if s >= 0 else _id(model, mujoco.mjtObj.mjOBJ_BODY, name)
     if b < 0:
         raise ValueError(f"fingertip {name!r} is no geom, site or body of the model")
-    part = _rigid_part(model, b)
+    part = _subtree(model, b, rigid=True)
     geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] in part and g in collide]
     if not geoms:
         raise ValueError(f"fingertip {name!r}: its body has no collision geom")
