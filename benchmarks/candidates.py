@@ -36,7 +36,7 @@ import os
 import sys
 import time
 
-from benchmarks import common
+from benchmarks import common, quality
 from benchmarks.quality import (
     BOX_SEED,
     PRESET_NAMES,
@@ -121,9 +121,7 @@ def _row(name: str, s: dict) -> list[str]:
 
 
 def format_table(rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(COLUMNS) + " |",
-             "|" + "|".join(["---"] + ["--:"] * (len(COLUMNS) - 1)) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+    return quality.format_table(rows, COLUMNS, text_columns=1)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -135,7 +133,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,
-                   help="least gene difference between candidates, rad / in (default 0.2)")
+                   help="least fingertip displacement between candidates touching with the same "
+                   "fingers, in (default 0.2)")
     p.add_argument("--wrist", choices=("fixed", "free"), default="fixed")
     p.add_argument("--presets", default=",".join(PRESET_NAMES),
                    help="comma-separated presets ('' for none; default all three)")

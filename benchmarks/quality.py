@@ -184,16 +184,18 @@ def table_row(objective: str, case: str, s: dict) -> list[str]:
             _pct(s.get("pick_physics_success")), _num(s["median_wall_per_search_s"], ".3g")]
 
 
-def format_table(rows: list[list[str]]) -> str:
-    """A Markdown table (columns padded to line up in a terminal too)."""
-    rows = [list(COLUMNS)] + rows
-    widths = [max(len(r[i]) for r in rows) for i in range(len(COLUMNS))]
+def format_table(rows: list[list[str]], columns=COLUMNS, text_columns: int = 2) -> str:
+    """A Markdown table (columns padded to line up in a terminal too); the first
+    ``text_columns`` left-aligned, the numbers right-aligned."""
+    rows = [list(columns)] + rows
+    widths = [max(len(r[i]) for r in rows) for i in range(len(columns))]
 
     def line(r):
-        cells = [c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))]
+        cells = [c.ljust(w) if i < text_columns else c.rjust(w)
+                 for i, (c, w) in enumerate(zip(r, widths))]
         return "| " + " | ".join(cells) + " |"
 
-    sep = "|" + "|".join(("-" * (w + 1) + ":" if i >= 2 else ":" + "-" * (w + 1))
+    sep = "|" + "|".join(("-" * (w + 1) + ":" if i >= text_columns else ":" + "-" * (w + 1))
                          for i, w in enumerate(widths)) + "|"
     return "\n".join([line(rows[0]), sep] + [line(r) for r in rows[1:]])
 
