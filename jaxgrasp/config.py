@@ -202,6 +202,12 @@ def make_object(cfg: RunConfig, hand=None):
             "cylinder": dict(radius=cfg.radius, height=cfg.height),
             "capsule": dict(radius=cfg.radius, height=cfg.height),
             "mesh": dict(mesh=cfg.mesh, scale=cfg.scale)}[cfg.object]
+    if cfg.object == "mesh" and hand is not None:
+        # the mesh's tables serve the run's largest virtual sphere
+        from jaxgrasp.meshes import MAX_RADIUS
+
+        largest = float(np.max(np.asarray(fitness_params(cfg, hand).sphere_radius)))
+        dims["max_radius"] = max(MAX_RADIUS, largest)
     rotation = cfg.rotation()
     try:
         obj = factory(cfg.object, **dims, rotation=rotation)

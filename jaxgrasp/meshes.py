@@ -68,10 +68,13 @@ from jaxgrasp.shapes import MARGIN_CAP, _check_pose
 from jaxgrasp.units import INCHES_PER_METRE
 
 __all__ = ["Mesh", "MeshLayout", "MeshQuery", "load_mesh", "read_obj_groups",
-           "PLANE_ANGLE_DEG", "EXTENSIONS"]
+           "PLANE_ANGLE_DEG", "MAX_RADIUS", "EXTENSIONS"]
 
 #: Facets whose normals differ by less than this count as one contact plane (degrees).
 PLANE_ANGLE_DEG = 30.0
+#: The largest virtual-sphere radius :func:`load_mesh`'s tables serve by default (in); the CLI
+#: raises it to the run's sphere radius where that is larger.
+MAX_RADIUS = 0.5
 #: Mesh file types :func:`load_mesh` reads.
 EXTENSIONS = (".obj", ".stl", ".ply")
 _FAR = 1.0e6                     # the padding triangle lies this far away (in)
@@ -694,7 +697,7 @@ def _sharp_edges(vertices, faces, angle_deg):
 
 
 def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m", *,
-              max_radius=0.5, cell_size=0.15, grid_step=0.125, max_listed=512,
+              max_radius=MAX_RADIUS, cell_size=0.15, grid_step=0.125, max_listed=512,
               bucket=True) -> Mesh:
     """Load a mesh file as a :class:`Mesh` (hand frame, inches).
 
@@ -704,7 +707,8 @@ def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m"
         position: ``[3]`` where the file's origin goes in the hand frame, in.
         rotation: ``[3, 3]`` hand-from-file rotation (default identity).
         unit: the file's length unit, ``"m"`` (default, converted to inches) or ``"in"``.
-        max_radius: the largest sphere radius the cell table serves exactly, in.
+        max_radius: the largest sphere radius the cell table serves exactly, in (areas of
+            larger spheres are NaN; :class:`~jaxgrasp.problem.GraspProblem` refuses them).
         cell_size: edge of a table cell, in.
         grid_step: spacing of the signed-distance grid, in.
         max_listed: most triangles a cell lists; a cell with more keeps the nearest ones and
@@ -715,7 +719,8 @@ def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m"
 
     Raises:
         ValueError: a missing file, an unsupported extension, an empty mesh, vertices with
-            NaN or inf, a zero, negative or non-finite ``scale``, an unknown ``unit``.
+            NaN or inf, a zero, negative or non-finite ``scale`` or ``max_radius``, an unknown
+            ``unit``.
     """
     path = os.path.abspath(os.fspath(path))
     name = os.path.basename(path)
@@ -729,6 +734,9 @@ def load_mesh(path, scale=1.0, position=(0.0, 0.0, 0.0), rotation=None, unit="m"
         raise ValueError(f"mesh scale must be a finite number > 0, got {scale!r}.")
     if unit not in ("m", "in"):
         raise ValueError(f"mesh unit must be 'm' or 'in', got {unit!r}.")
+    if not (np.isscalar(max_radius) and np.isfinite(max_radius) and max_radius > 0):
+        raise ValueError(f"mesh max_radius must be a finite number > 0 (in), got "
+                         f"{max_radius!r}.")
     rotation = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
     position = np.asarray(position, np.float64)
     _check_pose("Mesh", position, rotation)

@@ -9,7 +9,8 @@ Kinds and their dimensions (inches; ``position [3]`` and ``rotation [3, 3]`` for
   ``z``);
 * ``"ellipsoid"``: ``radii [3]`` semi-axes;
 * ``"mesh"``: ``mesh`` (a file path), ``scale`` (default 1), ``unit`` (``"m"`` default or
-  ``"in"``) (:func:`~jaxgrasp.meshes.load_mesh`).
+  ``"in"``), ``max_radius`` (the largest virtual-sphere radius its tables serve, in; default
+  :func:`~jaxgrasp.meshes.load_mesh`'s) (:func:`~jaxgrasp.meshes.load_mesh`).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ KINDS = {
     "cylinder": (("radius", "height"), ()),
     "capsule": (("radius", "height"), ()),
     "ellipsoid": (("radii",), ()),
-    "mesh": (("mesh",), ("scale", "unit")),
+    "mesh": (("mesh",), ("scale", "unit", "max_radius")),
 }
 
 
@@ -69,8 +70,9 @@ def make_object(kind: str, **dims):
         import trimesh  # noqa: F401
     except ModuleNotFoundError:
         raise ValueError("mesh objects need trimesh: pip install 'jaxgrasp[mesh]'") from None
+    tables = {} if dims.get("max_radius") is None else {"max_radius": float(dims["max_radius"])}
     return load_mesh(dims["mesh"], scale=dims.get("scale", 1.0), unit=dims.get("unit", "m"),
-                     **pose)
+                     **pose, **tables)
 
 
 def _plain(v):

@@ -103,6 +103,7 @@ class GraspProblem:
             set_("_wrist_seeds", np.asarray(wrist_mod.seed_wrists(self.hand, geometry, 4096),
                                             np.float32))
             extra_rules.setdefault("palm_clear", wrist_mod.palm_clear_rule(self.hand))
+        _check_sphere_radius(self.obj, self.params)
         if not isinstance(self.objective, str):
             set_("objective", types.MappingProxyType(dict(self.objective)))
         set_("weights", types.MappingProxyType(weights))
@@ -393,3 +394,18 @@ class GraspProblem:
             valid = set(fit.TERMS) | set(current["extra_terms"] or {})
             current["weights"] = {k: v for k, v in current["weights"].items() if k in valid}
         return GraspProblem(**current)
+
+
+def _check_sphere_radius(obj, params) -> None:
+    """ValueError where a bound mesh's tables do not serve the largest virtual sphere (its
+    areas would be NaN); skipped for traced parameters."""
+    limit = getattr(getattr(obj, "info", None), "max_radius", None)
+    if getattr(obj, "kind", None) != "mesh" or limit is None:
+        return
+    try:
+        largest = float(np.max(np.asarray(params.sphere_radius, np.float64)))
+    except jax.errors.TracerArrayConversionError:
+        return
+    if largest > limit * (1 + 1e-6):
+        raise ValueError(f"sphere radius {largest:g} in is larger than the {limit:g} in that "
+                         f"the mesh's tables serve; load it with max_radius >= {largest:g}")

@@ -214,7 +214,7 @@ def _write(path, text):
 @pytest.mark.parametrize("case, match", [
     ("missing", "does not exist"), ("extension", "unsupported extension"),
     ("empty", "no triangles"), ("nan", "NaN or inf"), ("scale0", "scale"),
-    ("scale-", "scale"), ("unit", "unit"),
+    ("scale-", "scale"), ("unit", "unit"), ("radius0", "max_radius"),
 ])
 def test_bad_inputs_raise(tmp_path, case, match):
     good = _write(tmp_path / "tri.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -226,9 +226,31 @@ def test_bad_inputs_raise(tmp_path, case, match):
         "scale0": (good, {"scale": 0.0}),
         "scale-": (good, {"scale": -2.0}),
         "unit": (good, {"unit": "cm"}),
+        "radius0": (good, {"max_radius": 0.0}),
     }[case]
     with pytest.raises(ValueError, match=match):
         load_mesh(args[0], **args[1])
+
+
+def test_the_tables_serve_the_runs_sphere_radius(box_mesh, tmp_path):
+    """A sphere larger than the mesh's tables serve is refused by the problem (its area would
+    be NaN); the CLI's mesh is loaded with tables for the run's largest sphere."""
+    from jaxgrasp import config
+    from jaxgrasp.fitness import FitnessParams
+    from jaxgrasp.problem import GraspProblem
+
+    with pytest.raises(ValueError, match="max_radius >= 0.6"):
+        GraspProblem(obj=box_mesh, params=FitnessParams(sphere_radius=jnp.float32(0.6)))
+    path = tmp_path / "box.stl"
+    trimesh.creation.box(extents=(3.0, 3.0, 6.0)).export(path)
+    for radius, served in [(0.6, 0.6), (0.4, 0.5)]:
+        cfg = config.resolve(flags=dict(object="mesh", mesh=str(path), scale=0.0254,
+                                        sphere_radius=radius))
+        problem, obj, _ = config.build(cfg)
+        assert obj.info.max_radius == pytest.approx(served)
+        tip = np.asarray(obj.center) + [1.5 + 0.5 * radius, 0.0, 0.0]   # half in a face
+        area = float(obj.sphere_area(jnp.asarray(tip, jnp.float32), radius))
+        assert area == pytest.approx(math.pi * 0.75 * radius**2, rel=1e-4)
 
 
 def test_single_nonconvex_mesh_warns_and_uses_its_hull(tmp_path):
