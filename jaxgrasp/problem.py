@@ -57,7 +57,9 @@ class GraspProblem:
         weights: ``term -> weight`` overriding single weights of ``objective`` (as the CLI's
             ``--weights``; a weight of 0 drops a term). After construction ``weights`` holds
             the full resolved dict. Unknown names raise ``ValueError`` listing the valid ones.
-        params: :class:`~jaxgrasp.fitness.FitnessParams` (default ``FitnessParams()``).
+        params: :class:`~jaxgrasp.fitness.FitnessParams` (default ``FitnessParams()``); a
+            bound mesh must serve its largest sphere radius (its ``max_radius``; else
+            ``ValueError``).
         extra_terms: own terms ``name -> fn(ctx: GraspContext) -> scalar``; a name equal to
             a built-in term replaces it; weight 1 unless ``objective``/``weights`` name it.
         rules: feasibility rules to apply (default all of :data:`~jaxgrasp.fitness.RULES`).
