@@ -4,6 +4,7 @@
         [--candidate-distance 0.2] [--wrist fixed|free] [--seeds 4] [--presets ...]
         [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
         [--population 400] [--restarts 1] [--processes N] [--json FILE]
+    python -m benchmarks.candidates --table FILE
 
 For every case (the cases of :mod:`benchmarks.quality`: presets, random boxes, primitives,
 meshes) and seed it runs ONE search as ``python -m jaxgrasp.run --candidates K`` does
@@ -15,8 +16,12 @@ Per search it records:
 * ``best holds``: the grasp the CLI reports (the highest-ranked candidate that holds) holds,
   i.e. at least one candidate holds; ``top holds``: the highest-ranked candidate holds (what
   a run without candidates would report);
-* ``holding``: how many of the ``K`` candidates hold (distinct by construction: pairwise more
-  than ``--candidate-distance`` apart in some gene);
+* ``holding``: how many of the ``K`` candidates hold (distinct by construction: their contact
+  layouts differ, :func:`jaxgrasp.candidates.layout_distance` above
+  ``--candidate-distance``);
+* the same two with the penetration of DexGraspBench's acceptance: a candidate counts there
+  when it holds and its hand-object penetration at the grasp pose (before the squeeze) is
+  under :data:`PENETRATION_MM` = 1 mm;
 * times: the search (compilation excluded, measured with JAX's monitoring events), its
   compilation, and the hold tests; ``held/s`` = holding candidates per second of search plus
   hold tests.
@@ -24,7 +29,9 @@ Per search it records:
 Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a JSON file of
 every candidate's record (:func:`slim_record`) with the machine, versions and settings,
 written after every search: ``--json FILE``, by default
-``benchmarks/results/candidates[-HAND]_<device>.json``.
+``benchmarks/results/candidates[-HAND]_<device>.json``.  ``--table FILE`` recomputes the
+tables of a stored run from its records (and rewrites its ``summary`` and
+``table_markdown``) without searching.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import math
 import os
 import sys
 import time
@@ -51,7 +59,11 @@ from benchmarks.quality import (
 )
 
 COLUMNS = ("case", "searches", "candidates", "best holds %", "top holds %",
-           "holding per search", "search s", "compile s", "hold tests s", "held/s")
+           "holding per search", "best holds, pen. < 1 mm %", "holding, pen. < 1 mm",
+           "search s", "compile s", "hold tests s", "held/s")
+#: DexGraspBench's hand-object penetration target (mm): a holding candidate whose penetration
+#: at the grasp pose (before the squeeze) is below it counts in the "pen. < 1 mm" columns.
+PENETRATION_MM = 1.0
 
 
 def run_case(case: dict, seed: int, settings: dict) -> dict:
@@ -94,9 +106,17 @@ def slim_record(rec: dict) -> dict:
             "physics": {k: phys[k] for k in keep if k in phys}}
 
 
+def clean_holds(records: list[dict]) -> list[bool]:
+    """Per candidate record: it holds with a hand-object penetration at the grasp pose below
+    :data:`PENETRATION_MM`."""
+    return [bool(c.get("holds")) and c["physics"].get("max_penetration_mm", math.inf)
+            < PENETRATION_MM for c in records]
+
+
 def summarize(runs: list[dict]) -> dict:
     n = len(runs)
     best = sum(r["best_holds"] for r in runs)
+    clean = [sum(clean_holds(r["records"])) for r in runs]
     top = sum(r["top_holds"] for r in runs)
     work = sum(r["search_s"] + r["physics_s"] for r in runs)
     held = sum(r["holding"] for r in runs)
@@ -105,6 +125,8 @@ def summarize(runs: list[dict]) -> dict:
                 top_holds=top / n if n else float("nan"), top_holds_ci95=wilson(top, n),
                 holding_mean=held / n if n else float("nan"),
                 holding_min=min((r["holding"] for r in runs), default=0),
+                best_holds_clean=sum(c > 0 for c in clean) / n if n else float("nan"),
+                holding_clean_mean=sum(clean) / n if n else float("nan"),
                 search_s=sum(r["search_s"] for r in runs) / max(n, 1),
                 compile_s=sum(r["compile_s"] for r in runs),
                 physics_s=sum(r["physics_s"] for r in runs) / max(n, 1),
@@ -116,6 +138,7 @@ def _row(name: str, s: dict) -> list[str]:
     return [name, str(s["searches"]), str(s["candidates"]),
             f"{100 * s['best_holds']:.0f} (CI {100 * ci[0]:.0f}–{100 * ci[1]:.0f})",
             f"{100 * s['top_holds']:.0f}", f"{s['holding_mean']:.1f} (min {s['holding_min']})",
+            f"{100 * s['best_holds_clean']:.0f}", f"{s['holding_clean_mean']:.1f}",
             f"{s['search_s']:.1f}", f"{s['compile_s']:.0f}", f"{s['physics_s']:.1f}",
             f"{s['held_per_s']:.3g}"]
 
@@ -150,7 +173,35 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--processes", type=int, default=os.cpu_count() or 1,
                    help="hold-test pool size (default: the CPU count)")
     p.add_argument("--json", metavar="FILE", help="where to write every candidate's numbers")
+    p.add_argument("--table", metavar="FILE", help="recompute the tables of a stored run "
+                   "(its JSON file, rewritten with them) instead of searching")
     return p
+
+
+def tables(cases: list[dict], runs: list[dict]) -> tuple[dict, dict, str]:
+    """``(per case summaries, pooled summary, Markdown table)`` of ``runs``."""
+    per_case = {c["name"]: summarize([r for r in runs if r["case"] == c["name"]])
+                for c in cases if any(r["case"] == c["name"] for r in runs)}
+    pooled = summarize(runs)
+    rows = [_row(n, s) for n, s in per_case.items()] + [_row("**all (pooled)**", pooled)]
+    return per_case, pooled, format_table(rows)
+
+
+def retable(path: str) -> int:
+    """``--table FILE``: the tables of a stored run, printed and written back into it."""
+    import json
+
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+        per_case, pooled, table = tables(doc["cases"], doc["runs"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"benchmarks.candidates: error: {path}: not a stored run ({e})", file=sys.stderr)
+        return 2
+    doc.update(summary=dict(per_case=per_case, pooled=pooled), table_markdown=table)
+    common.write_json(path, doc)
+    print(table)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -158,6 +209,8 @@ def main(argv=None) -> int:
     from jaxgrasp.objectives import OBJECTIVES
 
     args = parser().parse_args(argv)
+    if args.table:
+        return retable(args.table)
     if args.objective not in OBJECTIVES:
         print(f"benchmarks.candidates: error: unknown objective {args.objective!r}; "
               f"objectives: {', '.join(OBJECTIVES)}", file=sys.stderr)
@@ -190,15 +243,8 @@ def main(argv=None) -> int:
         "candidates", *([] if hand == "salisbury" else [hand]))
     runs: list[dict] = []
 
-    def tables():
-        per_case = {c["name"]: summarize([r for r in runs if r["case"] == c["name"]])
-                    for c in cases if any(r["case"] == c["name"] for r in runs)}
-        pooled = summarize(runs)
-        rows = [_row(n, s) for n, s in per_case.items()] + [_row("**all (pooled)**", pooled)]
-        return per_case, pooled, format_table(rows)
-
     def write(complete: bool):  # after every search: an interrupted run keeps what it measured
-        per_case, pooled, table = tables()
+        per_case, pooled, table = tables(cases, runs)
         common.write_json(path, dict(
             benchmark="benchmarks.candidates", complete=complete, started_utc=started,
             finished_utc=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -225,7 +271,7 @@ def main(argv=None) -> int:
           f"{args.wrist}, {args.candidates} candidates (distance {args.candidate_distance:g}), "
           f"population {args.population} x {args.generations} generations, restarts "
           f"{args.restarts}, {args.seeds} seeds x {len(cases)} cases\n")
-    print(tables()[2])
+    print(tables(cases, runs)[2])
     print(f"\nmachine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax devices "
           f"{', '.join(info['devices'])}; {settings['processes']} hold-test processes; "
           f"total {time.perf_counter() - t0:.0f} s")

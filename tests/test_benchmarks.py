@@ -115,4 +115,13 @@ def test_candidates_smallest_setting(tmp_path):
     pooled = doc["summary"]["pooled"]
     assert pooled["searches"] == 2
     assert pooled["best_holds"] == sum(r["best_holds"] for r in doc["runs"]) / 2
+    clean = [[c["holds"] and c["physics"]["max_penetration_mm"] < 1.0 for c in r["records"]]
+             for r in doc["runs"]]
+    assert pooled["best_holds_clean"] == sum(any(c) for c in clean) / 2
+    assert pooled["holding_clean_mean"] == sum(map(sum, clean)) / 2
+    # --table: the same tables again from the stored records
+    stored = out.read_text()
+    assert candidates.main(["--table", str(out)]) == 0
+    assert json.loads(out.read_text()) == json.loads(stored)
+    assert candidates.main(["--table", str(tmp_path / "none.json")]) == 2
     assert candidates.main(["--candidates", "0", "--json", str(out)]) == 2
