@@ -361,10 +361,7 @@ def candidate_record(problem, candidate: dict) -> dict:
 
     r = candidate["report"]
     q, _ = problem.pose(candidate["genome"])
-    layout = candidate.get("layout")
-    if layout is None:
-        layout = problem.contact_layout(candidate["genome"])
-    layout = np.asarray(layout, np.float64)
+    layout = np.asarray(candidate["layout"], np.float64)
     out = {"rank": candidate["rank"], "joint_angles": r["joint_angles"],
            "joints": joint_mapping(problem.hand, q), "wrist": r.get("wrist"),
            "touching": (layout[:, 0] > 0.5).tolist(),
