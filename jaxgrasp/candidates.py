@@ -32,7 +32,7 @@ from typing import NamedTuple
 import numpy as np
 
 __all__ = ["Archive", "archive_update", "empty_archive", "grasp_distance", "distinct_top_k",
-           "layout_distance", "ranking"]
+           "layout_distance", "ranking", "touches"]
 
 
 def ranking(fitness, feasible, maximize: bool = True) -> np.ndarray:
@@ -69,6 +69,13 @@ def layout_distance(a, b) -> np.ndarray:
     counted = counted | ~np.any(counted, axis=-1, keepdims=True)
     d = np.max(np.where(counted, move, 0.0), axis=-1)
     return np.where(np.any(touch_a != touch_b, axis=-1), np.inf, d)
+
+
+def touches(layouts) -> np.ndarray:
+    """``[...]`` whether any fingertip touches in flat contact layouts ``[..., 4 F]``
+    (:func:`layout_distance`'s descriptors)."""
+    a = np.asarray(layouts, np.float64)
+    return np.any(a.reshape(*a.shape[:-1], -1, 4)[..., 0] > 0.5, axis=-1)
 
 
 def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2,
@@ -125,16 +132,20 @@ def empty_archive(num_genes: int) -> Archive:
 
 def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
                    min_distance: float = 0.2, maximize: bool = True, describe=None,
-                   distance=grasp_distance) -> Archive:
+                   distance=grasp_distance, admit=None) -> Archive:
     """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
     ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
     (:func:`distinct_top_k`, ``distance`` over ``describe(genomes [M, D]) -> [M, E]``,
-    default the genomes); the archive's members come first, so ties keep the older one."""
+    default the genomes); the archive's members come first, so ties keep the older one.
+    ``admit(descriptors [M, E]) -> [M]`` bool, when given, leaves out the members it
+    refuses (e.g. grasps that touch nothing)."""
     d = archive.genomes.shape[-1]
     g = np.concatenate([archive.genomes, np.asarray(genomes, np.float64).reshape(-1, d)])
     f = np.concatenate([archive.fitness, np.asarray(fitness, np.float64).reshape(-1)])
     ok = np.concatenate([archive.feasible, np.asarray(feasible, bool).reshape(-1)])
     desc = None if describe is None else describe(g)
+    if admit is not None:
+        ok = ok & np.asarray(admit(g if desc is None else desc), bool).reshape(-1)
     keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,
                           maximize=maximize, descriptors=desc)
     return Archive(g[keep], f[keep], ok[keep])

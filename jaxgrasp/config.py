@@ -278,7 +278,8 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
     per-restart best fitness, and counts every restart's evaluations. ``held``: the
     :func:`~jaxgrasp.search.physics_pick` verdicts of ``--pick physics`` (``[K]`` bool).
     ``candidates``: :func:`~jaxgrasp.search.candidate_grasps` of ``--candidates K``; the record
-    then reports the best one that holds (the best one when none holds) and lists them all.
+    then reports the best one that holds (the best one when none holds; the search's best when
+    the list is empty: no grasp touches) and lists them all.
     """
     import jax
     import numpy as np
@@ -335,9 +336,10 @@ def result_record(cfg: RunConfig, problem, search, state, history, wall: float,
     }
     if "wrist" in r:
         result.update(wrist=r["wrist"], object_in_hand=r["object_in_hand"])
-    if candidates:
+    if candidates is not None:
         result["candidates"] = [candidate_record(problem, c) for c in candidates]
-        result["best_candidate"] = next((c["rank"] for c in candidates if c.get("holds")), 0)
+        result["best_candidate"] = next((c["rank"] for c in candidates if c.get("holds")),
+                                        0 if candidates else None)
         result["candidates_holding"] = sum(bool(c.get("holds")) for c in candidates)
     if restarts is not None:
         fit = np.asarray(restarts.best_fitness, float)

@@ -101,6 +101,12 @@ def summary(result: dict) -> str:
                      if any(result["restart_physics_success"]) else
                      "  pick physics: no restart holds in the MuJoCo hold test; reporting the "
                      "best fitness")
+    if "candidates" in result:
+        n, held = len(result["candidates"]), result["candidates_holding"]
+        lines.append(f"  candidates: {n} distinct grasps touching the object, {held} hold in "
+                     f"the MuJoCo hold test; reporting candidate {result['best_candidate']}"
+                     if n else "  candidates: no grasp of the search touches the object; "
+                     "reporting the best fitness")
     eps = result["evaluations_per_s"]
     if eps:
         lines.append(f"  wall time {result['wall_time_s']:.2f} s (compilation included), "

@@ -220,14 +220,18 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
     """``archive`` (:class:`jaxgrasp.candidates.Archive`; None: an empty one) with the members
     of ``state`` merged in (:func:`jaxgrasp.candidates.archive_update`), distinct by their
     contact layouts (:meth:`GraspSearch.contact_layouts`,
-    :func:`jaxgrasp.candidates.layout_distance`; ``min_distance`` in inches)."""
-    from jaxgrasp.candidates import archive_update, empty_archive, layout_distance
+    :func:`jaxgrasp.candidates.layout_distance`; ``min_distance`` in inches).  Only grasps
+    with at least one fingertip touching the object are kept
+    (:func:`jaxgrasp.candidates.touches`): one that touches nothing is no grasp, and the
+    hold test would only spend time on it."""
+    from jaxgrasp.candidates import archive_update, empty_archive, layout_distance, touches
 
     genomes, fitness, feasible = state_members(state)
     if archive is None:
         archive = empty_archive(genomes.shape[-1])
     return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
-                          describe=search.contact_layouts, distance=layout_distance)
+                          describe=search.contact_layouts, distance=layout_distance,
+                          admit=touches)
 
 
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
@@ -251,7 +255,8 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     """
     problem = search.problem
     chosen = archive_state(search, archive, state, k, min_distance)  # the archive's rule
-    layouts = search.contact_layouts(chosen.genomes).reshape(len(chosen.fitness), -1, 4)
+    layouts = search.contact_layouts(chosen.genomes).reshape(len(chosen.fitness),
+                                                             problem.hand.num_fingers, 4)
     out = []
     for rank, (flat, layout) in enumerate(zip(chosen.genomes, layouts)):
         genome = search.genome(jnp.asarray(flat, jnp.float32))

@@ -102,13 +102,14 @@ def test_candidates_smallest_setting(tmp_path):
     out = tmp_path / "c.json"
     assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
                             "--objective", "paper",
-                            "--generations", "2", "--population", "16", "--candidates", "3",
+                            "--generations", "2", "--population", "24", "--candidates", "3",
                             "--processes", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0, 1]
     for r in doc["runs"]:
         holds = [c["holds"] for c in r["records"]]
-        assert 1 <= r["candidates"] == len(holds) <= 3
+        assert 1 <= r["candidates"] == len(holds) <= 3  # grasps that touch (both seeds do)
+        assert all(any(c["touching"]) for c in r["records"])
         assert r["holding"] == sum(holds) and r["best_holds"] == any(holds)
         assert r["top_holds"] == holds[0]
         assert r["search_s"] > 0 and r["physics_s"] > 0

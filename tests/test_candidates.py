@@ -13,6 +13,7 @@ from jaxgrasp.candidates import (
     grasp_distance,
     layout_distance,
     ranking,
+    touches,
 )
 
 
@@ -96,6 +97,27 @@ def test_layout_distance_counts_only_touching_fingers():
     np.testing.assert_allclose(layout_distance(rows, a), [0.0, 0.3, np.inf])
 
 
+def test_archive_admits_only_grasps_that_touch():
+    """``admit=touches``: a grasp with no fingertip touching never enters the archive, even
+    when it ranks first; one touching fingertip is enough."""
+    rng = np.random.default_rng(1)
+    tips = rng.normal(size=(3, 3))
+    touch = [[0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 1, 1], [0, 1, 1]]
+    layouts = np.stack([_layout(t, tips + k) for k, t in enumerate(touch)])
+    np.testing.assert_array_equal(touches(layouts), [False, True, False, True, True])
+    assert touches(layouts.reshape(5, 1, 12)).shape == (5, 1)
+    genomes = rng.normal(size=(5, 9))
+    describe = lambda g: layouts[[int(np.flatnonzero((genomes == row).all(1))[0])  # noqa: E731
+                                  for row in g]]
+    a = archive_update(empty_archive(9), genomes, np.arange(5.0)[::-1], np.ones(5, bool), 5,
+                       0.2, describe=describe, distance=layout_distance, admit=touches)
+    np.testing.assert_array_equal(a.genomes, genomes[[1, 3, 4]])
+    # the refused members stay out when the archive is merged again
+    b = archive_update(a, genomes, np.arange(5.0)[::-1], np.ones(5, bool), 5, 0.2,
+                       describe=describe, distance=layout_distance, admit=touches)
+    np.testing.assert_array_equal(b.genomes, genomes[[1, 3, 4]])
+
+
 def test_distinct_top_k_over_layouts_keeps_one_of_grasps_that_differ_in_an_idle_finger():
     rng = np.random.default_rng(0)
     tips = rng.normal(size=(3, 3))
@@ -171,6 +193,7 @@ def test_cli_candidates_are_distinct_validated_and_previewed(wrist, tmp_path):
     cands = r["candidates"]
     assert 1 <= len(cands) <= 4 and [c["rank"] for c in cands] == list(range(len(cands)))
     for c in cands:
+        assert any(c["touching"])  # a grasp that touches nothing is no candidate
         assert isinstance(c["physics"]["success"], bool) and "directions" in c["physics"]
         assert np.isfinite(c["fitness"]) and c["joints"]
     layouts = [_layout(c["touching"], c["fingertips_in_object"]) for c in cands]

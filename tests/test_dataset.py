@@ -73,8 +73,10 @@ def test_a_small_data_set(local_run):
         r = json.loads(text)
         assert r["object"] == name[:-5] and r["candidates"] == len(r["grasps"]) <= 2
         for g in r["grasps"]:
+            assert any(g["touching"])  # only grasps that touch the object
             assert isinstance(g["holds"], bool) and "directions" in g["physics"]
             assert len(g["wrist"]["position"]) == 3
+    assert sum(json.loads(t)["candidates"] for t in files.values()) >= 1
     rows = (local_run / "summary.csv").read_text().splitlines()
     assert rows[0] == ",".join(dataset.SUMMARY_FIELDS) and len(rows) == 4
 
