@@ -223,8 +223,10 @@ def make_object(cfg: RunConfig, hand=None):
 
             target = place_object(hand, verts - centre,
                                   clearance=float(np.max(np.asarray(link_radii(hand)))))
-        return factory(cfg.object, **dims, rotation=rotation,
-                       position=tuple(float(v) for v in target - centre))
+        position = tuple(float(v) for v in target - centre)
+        if cfg.object == "mesh":  # moved, not rebuilt: its tables take seconds to build
+            return obj.posed(position, rotation)
+        return factory(cfg.object, **dims, rotation=rotation, position=position)
     except (ValueError, OSError) as e:
         raise ConfigError(str(e).rstrip(".")) from None
 

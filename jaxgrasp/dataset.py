@@ -7,10 +7,11 @@ For each object (a mesh file of the folder, or each ``file`` of a manifest's ``o
 list, in metres), the CLI's search (:func:`jaxgrasp.config.build`: the hand, the object at
 the centre of the hand's reach or searched around with ``--wrist free``) runs ``--restarts``
 independent searches in one compiled call; the best ``--grasps`` distinct grasps that touch
-the object (from the archive and their final populations) are hold-tested in MuJoCo (:func:`jaxgrasp.search.candidate_grasps`) and
-written, with their verdicts, to ``OUT/<object>.json`` (atomically).  ``OUT/summary.csv`` has a
-row per object: candidates, held, distinct, best fitness, seconds (from ``OUT/timing.csv``; the
-object files hold nothing that depends on the machine or the time).
+the object (from the archive and their final populations) are hold-tested in MuJoCo
+(:func:`jaxgrasp.search.candidate_grasps`) and written, with their verdicts, to
+``OUT/<object>.json`` (atomically).  ``OUT/summary.csv`` has a row per object: candidates,
+held, distinct, best fitness, seconds (from ``OUT/timing.csv``; the object files hold nothing
+that depends on the machine or the time).
 
 With ``--ray [ADDRESS]`` (the ``ray`` extra) every object is a Ray task (one CPU, or
 ``--ray-gpus`` GPUs): on a local cluster, or on the cluster at ``ADDRESS``.  A task whose

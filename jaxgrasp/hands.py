@@ -60,6 +60,8 @@ first capsule of every finger is a point at its base.  Roles: fingers 0 and 1, t
 from __future__ import annotations
 
 import dataclasses
+import functools
+import warnings
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -470,13 +472,35 @@ def salisbury_hand(
 
 
 def _mjcf_hand(path: str, fingertips=None, name: str | None = None) -> Hand:
+    """:func:`jaxgrasp.mjcf.from_mjcf` of ``path``, read once per process while the file is
+    unchanged (a run asks for its hand several times; a Hand is immutable)."""
+    import os
+
+    try:
+        stat = os.stat(path)
+        key = (os.path.realpath(path), stat.st_mtime_ns, stat.st_size)
+    except OSError:
+        key = (path, None, None)  # from_mjcf says what is wrong with it
+    hand, said = _mjcf_hand_cached(key, path,
+                                   None if fingertips is None else tuple(fingertips), name)
+    for w in said:  # what reading the model warned, every time it is asked for
+        warnings.warn(w.message, w.category, stacklevel=3)
+    return hand
+
+
+@functools.lru_cache(maxsize=8)
+def _mjcf_hand_cached(key, path, fingertips, name):
+    del key  # only the cache's: the file's identity and version
     try:
         from jaxgrasp.mjcf import from_mjcf
     except ModuleNotFoundError as e:
         if e.name and e.name.split(".")[0] == "mujoco":
             raise ValueError("MJCF hands need mujoco: pip install 'jaxgrasp[physics]'") from None
         raise
-    return from_mjcf(path, fingertips, name=name)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        hand = from_mjcf(path, None if fingertips is None else list(fingertips), name=name)
+    return hand, tuple(said)
 
 
 def shadow_model_path() -> str:

@@ -92,6 +92,31 @@ def test_a_mesh_runs(tmp_path):
     assert np.isfinite(r["fitness"])
 
 
+@pytest.mark.skipif(not os.path.exists(RANDOM_OBJ), reason="needs ../shared/objects")
+def test_a_placed_mesh_is_the_mesh_loaded_there():
+    """The CLI's mesh, placed where the hand reaches (moved after its tables were built), is
+    the mesh loaded at that pose: the same vertices, distances, normals and sphere areas."""
+    from jaxgrasp import config
+    from jaxgrasp.meshes import load_mesh
+
+    cfg = config.validate(config.RunConfig(object="mesh", mesh=RANDOM_OBJ, euler=(20, 0, 35)))
+    hand = config.make_hand(cfg)
+    placed = config.make_object(cfg, hand)
+    g = placed.geometry()
+    there = load_mesh(RANDOM_OBJ, position=g.position, rotation=g.rotation)
+    np.testing.assert_allclose(g.vertices, there.geometry().vertices, atol=1e-9)
+    centre = np.asarray(g.vertices).mean(0)
+    pts = centre + np.random.default_rng(0).normal(scale=0.6, size=(64, 3))
+    np.testing.assert_allclose(placed.signed_distance(pts), there.signed_distance(pts),
+                               atol=2e-3)
+    near = np.abs(np.asarray(there.signed_distance(pts))) < 0.4
+    assert near.sum() >= 8
+    np.testing.assert_allclose(placed.sphere_area(pts[near], 0.4),
+                               there.sphere_area(pts[near], 0.4), rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(placed.surface_normal(pts[near]),
+                               there.surface_normal(pts[near]), atol=1e-3)
+
+
 def _model_hand_record(r):
     """The keys a model hand's result.json adds (its model, root body, joints, fingertips)."""
     assert r["hand"]["model_file"] and os.path.exists(r["hand"]["model_file"])

@@ -194,6 +194,8 @@ def test_shadow_registry_and_warning():
     with pytest.warns(UserWarning, match="rh_WRJ2, rh_WRJ1"):
         hand = get_hand("shadow")
     assert hand.info.name == "shadow" and hand.num_fingers == 5
+    with pytest.warns(UserWarning, match="rh_WRJ2, rh_WRJ1"):  # read once, said every time
+        assert get_hand("shadow") is hand
     with pytest.raises(ValueError, match="MJCF"):
         get_hand("salisbury", fingertips=["a", "b"])
     try:
