@@ -206,3 +206,21 @@ def test_cli_candidates_are_distinct_validated_and_previewed(wrist, tmp_path):
     assert archive is not None and 1 <= len(archive.fitness) <= 16
     if importlib.util.find_spec("plotly"):
         assert f"{len(cands)} candidates" in (out / "preview.html").read_text()
+
+
+def test_cli_candidates_of_an_object_out_of_reach(tmp_path, capsys):
+    """An object no fingertip can reach: no candidate (none touches), a result that says so,
+    the search's best reported, no preview; not a crash."""
+    import json
+
+    from jaxgrasp import run as cli
+
+    pytest.importorskip("mujoco")
+    out = tmp_path / "out"
+    assert cli.main([*CLI_TINY, "--position", "0", "0", "40", "--candidates", "4",
+                     "--out", str(out)]) == 0
+    r = json.loads((out / "result.json").read_text())
+    assert r["candidates"] == [] and r["candidates_holding"] == 0
+    assert r["best_candidate"] is None and r["quality"]["fingers_touching"] == 0
+    assert "candidates: no grasp of the search touches the object" in capsys.readouterr().out
+    assert not (out / "preview.html").exists()
