@@ -90,6 +90,9 @@ def summary(result: dict) -> str:
         lines.append(f"  quality: Q1 {qual['epsilon']:.4f}, force closure "
                      f"{'yes' if qual['force_closure'] else 'no'}, "
                      f"{qual['fingers_touching']:g} fingertips touching")
+        if qual["fingers_touching"] == 0:
+            lines.append("  no fingertip touches the object: no grasp was found (is the object "
+                         "within the hand's reach? see --position, or --wrist free)")
     if result.get("restarts"):
         fits = ", ".join("—" if v is None else f"{v:.4f}" for v in result["restart_best_fitness"])
         lines.append(f"  best of {result['restarts']} restarts: restart {result['best_restart']} "

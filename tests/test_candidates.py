@@ -222,5 +222,7 @@ def test_cli_candidates_of_an_object_out_of_reach(tmp_path, capsys):
     r = json.loads((out / "result.json").read_text())
     assert r["candidates"] == [] and r["candidates_holding"] == 0
     assert r["best_candidate"] is None and r["quality"]["fingers_touching"] == 0
-    assert "candidates: no grasp of the search touches the object" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "candidates: no grasp of the search touches the object" in printed
+    assert "no fingertip touches the object: no grasp was found" in printed
     assert not (out / "preview.html").exists()
