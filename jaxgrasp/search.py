@@ -238,8 +238,9 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
                      min_distance: float = 0.2, validate: bool = True,
                      processes: int | None = None, config=None,
                      archive=None) -> list[dict]:
-    """The best ``k`` distinct grasps of a search, each checked in MuJoCo: a list of dicts,
-    best first in the engine's ranking.
+    """The best ``k`` distinct grasps of a search that touch the object (at least one
+    fingertip), each checked in MuJoCo: a list of dicts (fewer than ``k``, or none, when fewer
+    distinct grasps touch), best first in the engine's ranking.
 
     The members of ``state``'s population (a batched state of restarts: all their
     populations, and every restart's best) and of ``archive`` (the distinct grasps kept
