@@ -60,9 +60,7 @@ def layout_distance(a, b) -> np.ndarray:
     fingertip centre, in): ``inf`` where different fingers touch, else the largest
     fingertip displacement among the touching ones (every finger's when none touches), in.
     ``[...]``."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    a = a.reshape(*a.shape[:-1], -1, 4)
-    b = b.reshape(*b.shape[:-1], -1, 4)
+    a, b = _per_finger(a), _per_finger(b)
     touch_a, touch_b = a[..., 0] > 0.5, b[..., 0] > 0.5
     move = np.sqrt(np.sum((a[..., 1:] - b[..., 1:]) ** 2, axis=-1))   # [..., F]
     counted = touch_a | touch_b
@@ -74,8 +72,13 @@ def layout_distance(a, b) -> np.ndarray:
 def touches(layouts) -> np.ndarray:
     """``[...]`` whether any fingertip touches in flat contact layouts ``[..., 4 F]``
     (:func:`layout_distance`'s descriptors)."""
+    return np.any(_per_finger(layouts)[..., 0] > 0.5, axis=-1)
+
+
+def _per_finger(layouts) -> np.ndarray:
+    """Flat contact layouts ``[..., 4 F]`` as ``[..., F, 4]`` (float64)."""
     a = np.asarray(layouts, np.float64)
-    return np.any(a.reshape(*a.shape[:-1], -1, 4)[..., 0] > 0.5, axis=-1)
+    return a.reshape(*a.shape[:-1], -1, 4)
 
 
 def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2,
