@@ -100,8 +100,8 @@ def slim_record(rec: dict) -> dict:
     """A candidate's record (:func:`jaxgrasp.config.candidate_record`) without what repeats
     (joints by name, the fitness components, the hold test's per-direction detail)."""
     phys = rec.get("physics") or {}
-    keep = ("success", "max_penetration_mm", "fingers_in_contact", "fingers_in_contact_grasp",
-            "squeeze_displacement", "stable")
+    keep = ("success", "max_penetration_mm", "max_penetration_body", "fingers_in_contact",
+            "fingers_in_contact_grasp", "squeeze_displacement", "stable")
     return {**{k: v for k, v in rec.items() if k not in ("joints", "components", "physics")},
             "physics": {k: phys[k] for k in keep if k in phys}}
 

@@ -116,10 +116,12 @@ def summary(result: dict) -> str:
                      f"{result['evaluations']} evaluations ({eps / 1e6:.2f} M/s)")
     if result.get("validation"):
         v = result["validation"]
+        where = f", {v['max_penetration_body']}" if v.get("max_penetration_body") else ""
         lines.append(f"  physics: {'HELD' if v['success'] else 'FAILED'} "
                      f"({sum(d['passed'] for d in v['directions'].values())}/6 directions, "
                      f"{v['fingers_in_contact']} fingers in contact, max penetration "
-                     f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm)")
+                     f"{v['max_penetration']:.3f} in = {25.4 * v['max_penetration']:.2f} mm"
+                     f"{where})")
     return "\n".join(lines)
 
 

@@ -133,6 +133,7 @@ class ValidationResult:
     squeeze_displacement: float       # m, object motion caused by the squeeze alone
     squeeze_targets: list[list[float]]  # rad, the position-actuator targets used
     stable: bool = True               # False if MuJoCo reported a numerical problem
+    max_penetration_body: str | None = None  # the hand body of max_penetration (None: no contact)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -144,6 +145,7 @@ class ValidationResult:
             },
             "max_penetration": float(self.max_penetration),
             "max_penetration_mm": float(self.max_penetration) * INCH * 1000.0,
+            "max_penetration_body": self.max_penetration_body,
             "max_penetration_squeezed": float(self.max_penetration_squeezed),
             "hand_hand_penetration": float(self.hand_hand_penetration),
             "fingers_in_contact": int(self.fingers_in_contact),
@@ -167,7 +169,8 @@ class ValidationResult:
         return (f"{head}: {6 - len(failed)}/6 directions pass (worst displacement "
                 f"{worst_d * 100:.2f} cm, worst rotation {worst_r:.1f} deg{tail}); "
                 f"fingers in contact {self.fingers_in_contact}; max penetration "
-                f"{self.max_penetration:.4f} in ({self.max_penetration * INCH * 1000:.2f} mm)")
+                f"{self.max_penetration:.4f} in ({self.max_penetration * INCH * 1000:.2f} mm"
+                f"{', ' + self.max_penetration_body if self.max_penetration_body else ''})")
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -434,20 +437,31 @@ def check_positions(hand, q, box=None) -> dict[str, float]:
 # ----------------------------------------------------------------------------- contacts (CPU)
 
 
-def _contacts(model, data, idx: _Index) -> tuple[float, float, set[int]]:
+def _contacts(model, data, idx: _Index) -> tuple[float, float, set[int], str | None]:
     """(max hand-object penetration m, max hand-hand penetration m, fingers with a contact
-    on the object) from data.contact."""
+    on the object, the hand body of the deepest hand-object contact) from data.contact."""
     ho = hh = 0.0
     fingers: set[int] = set()
+    deepest, depth = None, -math.inf
     for c in data.contact[: data.ncon]:
         g1, g2 = int(c.geom1), int(c.geom2)
         f1, f2 = idx.geom_finger[g1], idx.geom_finger[g2]
         if idx.obj_geom in (g1, g2) and max(f1, f2) >= 0:
             ho = max(ho, -c.dist)
+            if -c.dist > depth:
+                depth, deepest = -c.dist, (g2 if g1 == idx.obj_geom else g1)
             fingers.add(int(max(f1, f2)))
         elif f1 >= 0 and f2 >= 0:
             hh = max(hh, -c.dist)
-    return ho, hh, fingers
+    return ho, hh, fingers, _body_of(model, deepest)
+
+
+def _body_of(model, geom: int | None) -> str | None:
+    """The name of geom ``geom``'s body (``None`` for no geom)."""
+    if geom is None:
+        return None
+    body = int(model.geom_bodyid[geom])
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or f"body {body}"
 
 
 def _fingers_near(model, data, idx: _Index, tol_m: float) -> int:
@@ -574,7 +588,7 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
         mujoco.mj_forward(model, data)
 
     pose(q)  # the planned grasp: penetration and contacts as planned
-    ho0, hh0, _ = _contacts(model, data, idx)
+    ho0, hh0, _, deepest = _contacts(model, data, idx)
     tol_m = cfg.contact_tolerance * INCH
     near0 = _fingers_near(model, data, idx, tol_m)
     box_m = (size_m, pos_m, rot)
@@ -591,7 +605,7 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
                                           / cfg.squeeze_waypoints).ravel()
             mujoco.mj_step(model, data, nstep=cfg.squeeze_substeps)
     mujoco.mj_forward(model, data)
-    ho1, _, _ = _contacts(model, data, idx)
+    ho1, _, _, _ = _contacts(model, data, idx)
     near1 = _fingers_near(model, data, idx, tol_m)
     squeeze_disp = float(np.linalg.norm(data.qpos[oa:oa + 3] - pos_m))
     sig = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -613,6 +627,7 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
         squeeze_displacement=squeeze_disp,
         squeeze_targets=target.tolist(),
         stable=stable,
+        max_penetration_body=deepest,
     )
 
 
@@ -1031,22 +1046,26 @@ def _clip_genome(desc: HandDesc, sc: _Scene, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _model_contacts(model, data, sc: _Scene) -> tuple[float, float, set[int]]:
+def _model_contacts(model, data, sc: _Scene) -> tuple[float, float, set[int], str | None]:
     """(max hand-object penetration, max penetration between different fingers, fingers
-    touching the object), model units, from data.contact."""
+    touching the object, the hand body of the deepest hand-object contact), model units,
+    from data.contact."""
     ho = hh = 0.0
     fingers: set[int] = set()
+    deepest, depth = None, -math.inf
     obj = set(sc.obj_geoms)
     for c in data.contact[: data.ncon]:
         g1, g2 = int(c.geom1), int(c.geom2)
         f1, f2 = sc.geom_finger[g1], sc.geom_finger[g2]
         if (g1 in obj) != (g2 in obj):
             ho = max(ho, -c.dist)
+            if -c.dist > depth:
+                depth, deepest = -c.dist, (g2 if g1 in obj else g1)
             if max(f1, f2) >= 0:
                 fingers.add(int(max(f1, f2)))
         elif f1 >= 0 and f2 >= 0 and f1 != f2:
             hh = max(hh, -c.dist)
-    return ho, hh, fingers
+    return ho, hh, fingers, _body_of(model, deepest)
 
 
 def _model_fingers_near(model, data, sc: _Scene, tol: float) -> int:
@@ -1132,7 +1151,7 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
 
     pose(q)
     axes = _root_pose(model, data, desc.root_body)[1]  # the forces act along the hand's axes
-    ho0, hh0, _ = _model_contacts(model, data, sc)
+    ho0, hh0, _, deepest = _model_contacts(model, data, sc)
     tol = cfg.contact_tolerance * per_inch
     near0 = _model_fingers_near(model, data, sc, tol)
     target = stepped(cfg.squeeze_depth * per_inch)
@@ -1145,7 +1164,7 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
             data.ctrl[:] = _ctrl(model, sc, _joint_map(desc, g))
             mujoco.mj_step(model, data, nstep=cfg.squeeze_substeps)
     mujoco.mj_forward(model, data)
-    ho1, _, _ = _model_contacts(model, data, sc)
+    ho1, _, _, _ = _model_contacts(model, data, sc)
     near1 = _model_fingers_near(model, data, sc, tol)
     squeeze_disp = float(np.linalg.norm(data.qpos[oa:oa + 3] - pos0)) * unit
     sig = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -1166,6 +1185,7 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
         squeeze_displacement=squeeze_disp,
         squeeze_targets=target.tolist(),
         stable=stable,
+        max_penetration_body=deepest,
     )
 
 

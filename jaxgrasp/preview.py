@@ -247,9 +247,10 @@ def verdict_summary(verdict) -> dict:
     if failed:
         text += " (failed " + " ".join(failed) + ")"
     pen = verdict.get("max_penetration_mm")
+    where = f" ({verdict['max_penetration_body']})" if verdict.get("max_penetration_body") else ""
     return {"physics": "held" if verdict.get("success") else "failed",
             "directions": text if dirs else "–",
-            "penetration": "–" if pen is None else f"{float(pen):.3g} mm"}
+            "penetration": "–" if pen is None else f"{float(pen):.3g} mm{where}"}
 
 
 def _candidate_lines(i: int, n: int, cand: Mapping) -> list[str]:

@@ -133,6 +133,12 @@ def test_single_finger_fails(hand, box):
 def test_penetration_is_reported(hand, box):
     r = P.validate_grasp(hand, box, pinch(pen=0.05))
     assert r.max_penetration == pytest.approx(0.05, abs=2e-3)
+    q = pinch()
+    q[2] = pinch(pen=0.05)[2]  # only the thumb sinks in: the verdict names its body
+    r = P.validate_grasp(hand, box, q)
+    assert r.max_penetration == pytest.approx(0.05, abs=2e-3)
+    assert r.max_penetration_body == "f2_link2" and "f2_link2" in r.verdict()
+    assert r.to_dict()["max_penetration_body"] == "f2_link2"
 
 
 def _result_json(path, q, **extra):

@@ -376,6 +376,18 @@ def test_allegro_sphere_pipeline():
     assert res.max_penetration < 0.01 and res.fingers_in_contact_grasp >= 1
     assert np.shape(res.squeeze_targets) == ALLEGRO_CLOSED.shape
     json.dumps(res.to_dict())
+    # a larger sphere: the verdict names the body of the deepest contact, as MuJoCo lists it
+    obj = shape("sphere", centre, radius=radius + 0.15)
+    m = P.model_from_hand(hand, obj, ALLEGRO_CLOSED)
+    d = P.posed_data(m, hand, ALLEGRO_CLOSED)
+    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
+    depth, body = max((-c.dist, int(m.geom_bodyid[c.geom2 if m.geom_bodyid[c.geom1] == b
+                                                   else c.geom1]))
+                      for c in d.contact[:d.ncon]
+                      if (m.geom_bodyid[c.geom1] == b) != (m.geom_bodyid[c.geom2] == b))
+    res = P.validate_grasp(hand, obj, ALLEGRO_CLOSED)
+    assert depth > 0.001 and res.max_penetration == pytest.approx(depth / IN, rel=1e-6)
+    assert res.max_penetration_body == mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, body)
 
 
 @needs_allegro

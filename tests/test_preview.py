@@ -132,7 +132,7 @@ class _Verdict:
 
     def to_dict(self):
         return {"success": False, "directions": {"+x": {"passed": True}, "-z": {"passed": False}},
-                "max_penetration_mm": 1.5}
+                "max_penetration_mm": 1.5, "max_penetration_body": "ff_medial"}
 
 
 VERDICTS = [
@@ -183,7 +183,7 @@ def test_page_is_self_contained_and_lists_every_candidate(page):
     _check_page(path, reports)
     text = path.read_text(encoding="utf-8")
     assert "held" in text and "failed" in text and "not tested" in text
-    assert "3/3" in text and "1/2 (failed -z)" in text and "1.5 mm" in text
+    assert "3/3" in text and "1/2 (failed -z)" in text and "1.5 mm (ff_medial)" in text
     assert "0.0123" in text  # Q1
 
 
