@@ -1,7 +1,8 @@
 """Candidate grasps that hold: ``jaxgrasp.run --candidates K`` over many cases and seeds.
 
-    python -m benchmarks.candidates [--hand NAME_OR_MJCF] [--objective hold] [--candidates 32]
-        [--candidate-distance 0.2] [--wrist fixed|free] [--seeds 4] [--presets ...]
+    python -m benchmarks.candidates [--hand NAME_OR_MJCF] [--objective hold]
+        [--weights NAME=VALUE ...] [--candidates 32] [--candidate-distance 0.2]
+        [--wrist fixed|free] [--seeds 4] [--presets ...]
         [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
         [--population 400] [--restarts 1] [--processes N] [--json FILE]
     python -m benchmarks.candidates --table FILE
@@ -153,6 +154,8 @@ def parser() -> argparse.ArgumentParser:
                                 "reports, and distinct holding candidates per search.")
     p.add_argument("--hand", default="salisbury", help="a hand name or an MJCF file")
     p.add_argument("--objective", default="hold", help="the objective (default hold)")
+    p.add_argument("--weights", nargs="+", default=[], metavar="NAME=VALUE",
+                   help="override single weights of the objective (as jaxgrasp.run)")
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,
@@ -215,6 +218,15 @@ def main(argv=None) -> int:
         print(f"benchmarks.candidates: error: unknown objective {args.objective!r}; "
               f"objectives: {', '.join(OBJECTIVES)}", file=sys.stderr)
         return 2
+    weights = {}
+    for item in args.weights:
+        name, _, value = item.partition("=")
+        try:
+            weights[name.strip()] = float(value)
+        except ValueError:
+            print(f"benchmarks.candidates: error: --weights expects NAME=NUMBER, got {item!r}",
+                  file=sys.stderr)
+            return 2
     for name in ("candidates", "seeds", "generations", "restarts"):
         if getattr(args, name) < 1:
             print(f"benchmarks.candidates: error: --{name} must be >= 1", file=sys.stderr)
@@ -234,7 +246,8 @@ def main(argv=None) -> int:
                     candidate_distance=args.candidate_distance, wrist=args.wrist,
                     generations=args.generations, population=args.population,
                     restarts=args.restarts, processes=max(1, args.processes),
-                    seeds=args.seeds, sphere_radius=None, max_penetration=None)
+                    seeds=args.seeds, sphere_radius=None, max_penetration=None,
+                    weights=weights or None)
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     info = common.machine_info()
@@ -267,7 +280,8 @@ def main(argv=None) -> int:
         print(f"benchmarks.candidates: error: {e}", file=sys.stderr)
         return 2
     write(complete=True)
-    print(f"jaxgrasp candidates: hand {args.hand}, objective {args.objective}, wrist "
+    print(f"jaxgrasp candidates: hand {args.hand}, objective {args.objective}"
+          f"{''.join(f' {k}={v:g}' for k, v in weights.items())}, wrist "
           f"{args.wrist}, {args.candidates} candidates (distance {args.candidate_distance:g}), "
           f"population {args.population} x {args.generations} generations, restarts "
           f"{args.restarts}, {args.seeds} seeds x {len(cases)} cases\n")

@@ -319,6 +319,7 @@ def _config(objective, case, settings):
         objective=objective, hand=settings["hand"],
         preset=case["name"] if case["name"] in PRESETS else None,
         sphere_radius=settings["sphere_radius"], max_penetration=settings["max_penetration"],
+        weights=settings.get("weights"),
         search=dict(generations=settings["generations"], population=settings["population"],
                     seed=0), **flags)
 

@@ -101,11 +101,14 @@ def test_candidates_smallest_setting(tmp_path):
 
     out = tmp_path / "c.json"
     assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
-                            "--objective", "paper",
+                            "--objective", "paper", "--weights", "epsilon=2",
                             "--generations", "2", "--population", "24", "--candidates", "3",
                             "--processes", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0, 1]
+    assert doc["settings"]["weights"] == {"epsilon": 2.0}
+    cfg = candidates._config("paper", doc["cases"][0], doc["settings"])  # what each search ran
+    assert cfg.weights == {"epsilon": 2.0} and cfg.objective == "paper"
     for r in doc["runs"]:
         holds = [c["holds"] for c in r["records"]]
         assert 1 <= r["candidates"] == len(holds) <= 3  # grasps that touch (both seeds do)
@@ -126,3 +129,6 @@ def test_candidates_smallest_setting(tmp_path):
     assert json.loads(out.read_text()) == json.loads(stored)
     assert candidates.main(["--table", str(tmp_path / "none.json")]) == 2
     assert candidates.main(["--candidates", "0", "--json", str(out)]) == 2
+    for bad in ("epsilon", "epsilon=x", "nope=1"):
+        assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "1",
+                                "--weights", bad, "--json", str(tmp_path / "bad.json")]) == 2
