@@ -440,28 +440,30 @@ def check_positions(hand, q, box=None) -> dict[str, float]:
 def _contacts(model, data, idx: _Index) -> tuple[float, float, set[int], str | None]:
     """(max hand-object penetration m, max hand-hand penetration m, fingers with a contact
     on the object, the hand body of the deepest hand-object contact) from data.contact."""
-    ho = hh = 0.0
+    hh = 0.0
     fingers: set[int] = set()
-    deepest, depth = None, -math.inf
+    depths = []  # (penetration, hand geom) of each hand-object contact
     for c in data.contact[: data.ncon]:
         g1, g2 = int(c.geom1), int(c.geom2)
         f1, f2 = idx.geom_finger[g1], idx.geom_finger[g2]
         if idx.obj_geom in (g1, g2) and max(f1, f2) >= 0:
-            ho = max(ho, -c.dist)
-            if -c.dist > depth:
-                depth, deepest = -c.dist, (g2 if g1 == idx.obj_geom else g1)
+            depths.append((-c.dist, g2 if g1 == idx.obj_geom else g1))
             fingers.add(int(max(f1, f2)))
         elif f1 >= 0 and f2 >= 0:
             hh = max(hh, -c.dist)
-    return ho, hh, fingers, _body_of(model, deepest)
+    ho, body = _deepest(model, depths)
+    return ho, hh, fingers, body
 
 
-def _body_of(model, geom: int | None) -> str | None:
-    """The name of geom ``geom``'s body (``None`` for no geom)."""
-    if geom is None:
-        return None
+def _deepest(model, depths) -> tuple[float, str | None]:
+    """``(max(0, deepest penetration), the name of that contact's hand body)`` of
+    ``(penetration, hand geom)`` pairs; ``(0.0, None)`` for none."""
+    if not depths:
+        return 0.0, None
+    depth, geom = max(depths)
     body = int(model.geom_bodyid[geom])
-    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or f"body {body}"
+    return max(depth, 0.0), mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or \
+        f"body {body}"
 
 
 def _fingers_near(model, data, idx: _Index, tol_m: float) -> int:
@@ -1050,22 +1052,21 @@ def _model_contacts(model, data, sc: _Scene) -> tuple[float, float, set[int], st
     """(max hand-object penetration, max penetration between different fingers, fingers
     touching the object, the hand body of the deepest hand-object contact), model units,
     from data.contact."""
-    ho = hh = 0.0
+    hh = 0.0
     fingers: set[int] = set()
-    deepest, depth = None, -math.inf
+    depths = []  # (penetration, hand geom) of each hand-object contact
     obj = set(sc.obj_geoms)
     for c in data.contact[: data.ncon]:
         g1, g2 = int(c.geom1), int(c.geom2)
         f1, f2 = sc.geom_finger[g1], sc.geom_finger[g2]
         if (g1 in obj) != (g2 in obj):
-            ho = max(ho, -c.dist)
-            if -c.dist > depth:
-                depth, deepest = -c.dist, (g2 if g1 in obj else g1)
+            depths.append((-c.dist, g2 if g1 in obj else g1))
             if max(f1, f2) >= 0:
                 fingers.add(int(max(f1, f2)))
         elif f1 >= 0 and f2 >= 0 and f1 != f2:
             hh = max(hh, -c.dist)
-    return ho, hh, fingers, _body_of(model, deepest)
+    ho, body = _deepest(model, depths)
+    return ho, hh, fingers, body
 
 
 def _model_fingers_near(model, data, sc: _Scene, tol: float) -> int:
