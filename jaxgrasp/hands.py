@@ -197,6 +197,13 @@ class Hand(NamedTuple):
             ``K`` half-spaces ``n . x <= d`` (rows ``(n_x, n_y, n_z, d)``, ``n`` the unit
             outward normal, hand frame, in); ``P = 0``: no palm.  A padded row
             ``(0, 0, 0, -1)`` never bounds a solid.
+        link_sides: ``None`` or ``[F, J, S, 2, 3]``: up to ``S`` more capsules per link
+            (their axes' two ends in the frame of link ``j``, relative to joint ``j``, in),
+            for a link that its axis capsule does not fill out (a box link: two side
+            capsules of the link's radius reaching its wide side faces and four thin ones
+            along its long edges).  A side whose ends are both zero is none.  Only the
+            object-penetration rule reads them.
+        link_side_radius: ``None`` or ``[F, J, S]`` the radius of each side capsule, in.
         roles: :class:`FingerRoles` (static).
         info: :class:`HandInfo` (static): the model the hand comes from, joint names and
             couplings.
@@ -214,6 +221,8 @@ class Hand(NamedTuple):
     palm_planes: Any = np.zeros((0, 1, 4))
     roles: FingerRoles = FingerRoles()
     info: HandInfo = HandInfo()
+    link_sides: Any = None
+    link_side_radius: Any = None
 
     @property
     def num_fingers(self) -> int:
@@ -260,6 +269,8 @@ def make_hand(
     roles: FingerRoles | None = None,
     dtype=jnp.float32,
     info: HandInfo | None = None,
+    link_sides=None,
+    link_side_radius=None,
 ) -> Hand:
     """Build and validate a :class:`Hand` from array-likes (general constructor).
 
@@ -269,7 +280,8 @@ def make_hand(
     ``lower, upper [F, J]`` (``lower <= upper``), ``link_radius`` ``[]`` or ``[F, J]`` and
     ``fingertip_radius`` ``[]`` or ``[F]`` (``>= 0``; a scalar stays a scalar),
     ``palm_planes [P, K, 4]`` (default none; normals normalised), ``roles`` valid finger
-    indices (default none declared).
+    indices (default none declared), ``link_sides [F, J, S, 2, 3]`` with
+    ``link_side_radius [F, J, S]`` (``>= 0``; default none).
 
     Raises:
         ValueError: on a bad shape, a zero axis, a non-orthonormal base rotation, a
@@ -286,6 +298,8 @@ def make_hand(
     lr = np.asarray(link_radius, dtype=np.float64)
     fr = np.asarray(fingertip_radius, dtype=np.float64)
     palm = np.zeros((0, 1, 4)) if palm_planes is None else np.asarray(palm_planes, np.float64)
+    sides = None if link_sides is None else np.asarray(link_sides, np.float64)
+    side_r = None if sides is None else np.asarray(link_side_radius, np.float64)
     roles = FingerRoles() if roles is None else roles
     if lo.ndim != 2:
         raise ValueError(f"lower must have shape [F, J], got {lo.shape}")
@@ -318,6 +332,13 @@ def make_hand(
         raise ValueError("base_rotations must be orthonormal rotation matrices")
     if np.any(lr < 0) or np.any(fr < 0):
         raise ValueError("link_radius and fingertip_radius must be >= 0")
+    if sides is not None and (sides.ndim != 5 or sides.shape[:2] != (f, j)
+                              or sides.shape[3:] != (2, 3) or not np.all(np.isfinite(sides))):
+        raise ValueError(f"link_sides must be finite with shape [F, J, S, 2, 3] (F={f}, "
+                         f"J={j}), got {sides.shape}")
+    if sides is not None and (side_r.shape != sides.shape[:3] or not np.all(side_r >= 0)):
+        raise ValueError(f"link_side_radius must be >= 0 with shape {sides.shape[:3]} "
+                         f"[F, J, S], got {side_r.shape}")
     if palm.ndim != 3 or palm.shape[-1] != 4 or not np.all(np.isfinite(palm)):
         raise ValueError(f"palm_planes must be finite with shape [P, K, 4], got {palm.shape}")
     pn = np.linalg.norm(palm[..., :3], axis=-1)
@@ -344,6 +365,8 @@ def make_hand(
         palm_planes=cast(palm),
         roles=roles,
         info=HandInfo() if info is None else info,
+        link_sides=None if sides is None or sides.shape[2] == 0 else cast(sides),
+        link_side_radius=None if sides is None or sides.shape[2] == 0 else cast(side_r),
     )
 
 
@@ -360,6 +383,9 @@ class Finger(NamedTuple):
         link_radius: ``[]`` or ``[n]`` capsule radii, in.
         fingertip_radius: ``[]`` fingertip radius, in.
         base_rotation: ``[3, 3]`` hand-from-base rotation (default identity).
+        link_sides: ``None`` or ``[n, S, 2, 3]`` side capsule axes per link (see
+            :class:`Hand`), in.
+        link_side_radius: ``[n, S]`` their radii, in.
     """
 
     base_position: Any
@@ -371,6 +397,8 @@ class Finger(NamedTuple):
     link_radius: Any
     fingertip_radius: Any
     base_rotation: Any = np.eye(3)
+    link_sides: Any = None
+    link_side_radius: Any = None
 
 
 def hand_from_fingers(fingers: Sequence[Finger], palm_planes=None,
@@ -398,9 +426,18 @@ def hand_from_fingers(fingers: Sequence[Finger], palm_planes=None,
         arrays.append((ax, off, np.asarray(fg.lower, np.float64).reshape(n),
                        np.asarray(fg.upper, np.float64).reshape(n), lr))
     j_max = max(a[0].shape[0] for a in arrays)
-    axes, offsets, lows, highs, radii = [], [], [], [], []
-    for ax, off, lo, hi, lr in arrays:
-        pad = j_max - ax.shape[0]
+    side_arrays = [None if fg.link_sides is None else
+                   (np.asarray(fg.link_sides, np.float64).reshape(len(a[0]), -1, 2, 3),
+                    np.asarray(fg.link_side_radius, np.float64).reshape(len(a[0]), -1))
+                   for fg, a in zip(fingers, arrays, strict=True)]
+    s_max = max([0] + [s[0].shape[1] for s in side_arrays if s is not None])
+    axes, offsets, lows, highs, radii, sides, side_r = [], [], [], [], [], [], []
+    for (ax, off, lo, hi, lr), sd in zip(arrays, side_arrays, strict=True):
+        n = ax.shape[0]
+        sd, sr = (np.zeros((n, 0, 2, 3)), np.zeros((n, 0))) if sd is None else sd
+        sd = np.concatenate([sd, np.zeros((n, s_max - sd.shape[1], 2, 3))], axis=1)
+        sr = np.concatenate([sr, np.zeros((n, s_max - sr.shape[1]))], axis=1)
+        pad = j_max - n
         if pad:
             first = off[:1]
             off = np.concatenate([first, np.zeros((pad - 1, 3)), np.zeros((1, 3)), off[1:]])
@@ -408,11 +445,15 @@ def hand_from_fingers(fingers: Sequence[Finger], palm_planes=None,
             lo = np.concatenate([np.zeros(pad), lo])
             hi = np.concatenate([np.zeros(pad), hi])
             lr = np.concatenate([np.full(pad, lr[0]), lr])
+            sd = np.concatenate([np.zeros((pad, s_max, 2, 3)), sd])
+            sr = np.concatenate([np.zeros((pad, s_max)), sr])
         axes.append(ax)
         offsets.append(off)
         lows.append(lo)
         highs.append(hi)
         radii.append(lr)
+        sides.append(sd)
+        side_r.append(sr)
     return make_hand(
         base_positions=[fg.base_position for fg in fingers],
         base_rotations=[fg.base_rotation for fg in fingers],
@@ -420,7 +461,8 @@ def hand_from_fingers(fingers: Sequence[Finger], palm_planes=None,
         tip_offset=[fg.tip_offset for fg in fingers],
         lower=lows, upper=highs, link_radius=radii,
         fingertip_radius=[float(np.asarray(fg.fingertip_radius)) for fg in fingers],
-        palm_planes=palm_planes, roles=roles, dtype=dtype)
+        palm_planes=palm_planes, roles=roles, dtype=dtype,
+        link_sides=sides if s_max else None, link_side_radius=side_r if s_max else None)
 
 
 def salisbury_hand(

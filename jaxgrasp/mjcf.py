@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 import re
 import warnings
@@ -201,11 +202,15 @@ def _tip_of_geom(m, d, g, anchor) -> tuple[np.ndarray, float, float]:
 
 
 def _tip_of_bodies(m, d, bodies, anchor, what):
+    """``(centre, radius, geom)`` of the fingertip on the collision geom of ``bodies``
+    whose fingertip reaches farthest from ``anchor``."""
     geoms = _collision_geoms(m, bodies)
     if not geoms:
         raise ValueError(f"{what} has no geom to put a fingertip on; name a site with "
                          "fingertips=")
-    return max((_tip_of_geom(m, d, g, anchor) for g in geoms), key=lambda x: x[2])[:2]
+    tips = [_tip_of_geom(m, d, g, anchor) for g in geoms]
+    k = max(range(len(geoms)), key=lambda i: tips[i][2])
+    return tips[k][0], tips[k][1], geoms[k]
 
 
 def _geom_radius(m, d, g, direction) -> float:
@@ -222,6 +227,37 @@ def _geom_radius(m, d, g, direction) -> float:
             k = int(np.argmax(half))
         return float(min(half[i] for i in range(3) if i != k))
     return 0.0
+
+
+def _geom_sides(m, d, g, direction, radius) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Side capsules ``(start, end, radius)`` (world, model units) that fill out box geom
+    ``g`` on a link along ``direction`` beyond the link's axis capsule of ``radius``: with
+    ``n <= w`` the box's cross-section half-extents, two capsules of radius ``n`` along its
+    length, ``w - n`` either side of its centre along ``w`` (they reach its wide side faces;
+    none for a square section), and four of radius ``rho = n / 4`` along its long edges,
+    inset by ``rho`` on both faces (no edge lies more than ``rho (sqrt 2 - 1)`` outside).
+    None for other geoms (a mesh's bounding box is no fair picture of a rounded link), or
+    where the axis capsule already holds the whole cross-section.
+    """
+    if int(m.geom_type[g]) != _BOX or np.linalg.norm(direction) <= 1e-9:
+        return []
+    half, rot, centre = m.geom_size[g, :3], d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g]
+    k = int(np.argmax(np.abs(rot.T @ direction)))
+    narrow, wide = sorted((i for i in range(3) if i != k), key=lambda i: half[i])
+    n, w = float(half[narrow]), float(half[wide])
+    if math.hypot(n, w) <= 1.02 * radius:
+        return []
+    along = half[k] * rot[:, k]
+    out = []
+    if w - n > 0.02 * n:
+        out += [(centre + s * (w - n) * rot[:, wide] - along,
+                 centre + s * (w - n) * rot[:, wide] + along, n) for s in (1.0, -1.0)]
+    rho = 0.25 * n
+    for s1 in (1.0, -1.0):
+        for s2 in (1.0, -1.0):
+            edge = centre + s1 * (n - rho) * rot[:, narrow] + s2 * (w - rho) * rot[:, wide]
+            out.append((edge - along, edge + along, rho))
+    return out
 
 
 def _palm_solids(m, d, g) -> list[np.ndarray]:
@@ -479,19 +515,28 @@ def _from_mjcf(path, fingertips, root, name) -> Hand:
         if geom is not None:
             c, r, _ = _tip_of_geom(m, d, geom, anchor)
         else:
-            c, r = _tip_of_bodies(m, d, part, anchor, f"fingertip {tname!r}")
+            c, r, geom = _tip_of_bodies(m, d, part, anchor, f"fingertip {tname!r}")
             if site is not None:
                 c = d.site_xpos[site]
         anchors = [d.xanchor[j] for j in js]
         ends = anchors[1:] + [c]
-        radii = []
+        radii, sides = [], []  # sides: per link [(start, end, radius)], link frame
         for k, j in enumerate(js):
             bj = int(m.jnt_bodyid[j])
             bodies = [bj] if k < len(js) - 1 else sorted(set(part) | {bj})
             direction = ends[k] - anchors[k]
-            rk = max([_geom_radius(m, d, g, direction) for g in _collision_geoms(m, bodies)],
-                     default=0.0)
+            geoms = _collision_geoms(m, bodies)
+            rk = max([_geom_radius(m, d, g, direction) for g in geoms], default=0.0)
             radii.append(min(rk, r) if k == len(js) - 1 else rk)
+            sides.append([(to_root(a) - to_root(anchors[k]), to_root(b) - to_root(anchors[k]),
+                           rs * scale) for g in geoms
+                          for a, b, rs in _geom_sides(m, d, g, direction, radii[-1])
+                          if g != geom])  # the fingertip's geom is the fingertip sphere
+        s_max = max(len(sd) for sd in sides)
+        side_array, side_radius = np.zeros((len(js), s_max, 2, 3)), np.zeros((len(js), s_max))
+        for k, sd in enumerate(sides):
+            for i, (a, b, rs) in enumerate(sd):
+                side_array[k, i], side_radius[k, i] = (a, b), rs
         x = [to_root(a) for a in anchors]
         fingers.append(Finger(
             base_position=x[0],
@@ -501,7 +546,9 @@ def _from_mjcf(path, fingertips, root, name) -> Hand:
             lower=[m.jnt_range[j][0] if m.jnt_limited[j] else -np.pi for j in js],
             upper=[m.jnt_range[j][1] if m.jnt_limited[j] else np.pi for j in js],
             link_radius=np.asarray(radii) * scale,
-            fingertip_radius=r * scale))
+            fingertip_radius=r * scale,
+            link_sides=side_array if s_max else None,
+            link_side_radius=side_radius if s_max else None))
         ranges.append([(float(lo), float(hi)) for lo, hi in
                        zip(fingers[-1].lower, fingers[-1].upper, strict=True)])
         link_bodies.append([int(m.jnt_bodyid[j]) for j in js])

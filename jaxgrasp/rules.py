@@ -418,6 +418,35 @@ def rule_palm(ctx: GraspContext) -> jax.Array:
     return links_ok & tips_ok
 
 
+def _side_capsules(ctx: GraspContext, j: int) -> list[tuple[tuple, tuple, object]]:
+    """The side capsules ``(a, b, radius)`` of link ``j`` (``hand.link_sides``; the axis
+    ends ``p_j + R_j v``, components of ``[F]`` arrays, hand frame; ``radius [F]``, in);
+    sides that are zero for every finger of a hand known at trace time are left out."""
+    sides = ctx.hand.link_sides
+    if sides is None:
+        return []
+    known = static_value(sides)
+    radii = static_value(ctx.hand.link_side_radius)
+    radii = ctx.hand.link_side_radius if radii is None else radii
+    p = kin_parts(ctx)
+    pj, rj = p.joints[j], p.rotations[j]
+    r_link = _link_radius(ctx.hand, slice(None), j)
+    out = []
+    for i in range(sides.shape[2]):
+        ends, r_side = (known if known is not None else sides)[:, j, i], radii[:, j, i]
+        if known is not None:
+            present = np.any(ends, axis=(1, 2))
+            if not present.any():
+                continue
+            if isinstance(r_link, (np.ndarray, np.generic, float)):
+                # a finger without this side: a sphere of the link's radius at its joint,
+                # inside its axis capsule (so the slot keeps one static radius test)
+                r_side = np.where(present, r_side, np.broadcast_to(r_link, present.shape))
+        out.append(tuple(tuple(pj[r] + sum(rj[r][c] * ends[:, e, c] for c in range(3))
+                               for r in range(3)) for e in range(2)) + (r_side,))
+    return out
+
+
 def _static_greater(x, y) -> bool:
     """True when ``x`` and ``y`` are known at trace time and ``x > y`` everywhere."""
     x, y = static_value(x), static_value(y)
@@ -438,7 +467,9 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
     (a depth allowance of a whole link radius or more, or traced parameters) the signed
     distance (:meth:`~jaxgrasp.objects.Box.segment_signed_distance_c`).  Zero-length links
     (the Salisbury yaw link, a point at the proximal joint, which starts the next link) are
-    skipped.
+    skipped.  A link's side capsules (``hand.link_sides``: a box link's wide faces and long
+    edges) take the same test with their own radii, untrimmed, so that no face or edge of a
+    box link sinks deeper than the allowance either.
     """
     obj, hand = ctx.obj, ctx.hand
     starts, ends = _segments(ctx)
@@ -449,18 +480,19 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
         if j < last and lengths is not None and np.all(lengths[:, j] == 0.0):
             continue  # a point link (Salisbury yaw) is the start of the next link
         r_link = _link_radius(hand, slice(None), j)
-        need = r_link - ctx.params.max_link_depth
-        # a capsule that may only sink less than its radius (need > 0) is the exact outside
-        # distance; a deeper allowance needs the signed depth
-        exact = _static_greater(r_link, ctx.params.max_link_depth)
         trim = None
         if j == last:  # stop where the fingertip sphere covers the capsule
             trim = jnp.sqrt(jnp.maximum(jnp.square(hand.fingertip_radius)
                                         - jnp.square(r_link), 0.0))
-        if exact:
-            ok = ok & jnp.all(obj.segment_gap2_c(s, e, trim) >= jnp.square(need))
-        else:
-            ok = ok & jnp.all(obj.segment_signed_distance_c(s, e, trim) >= need)
+        for a, b, r, cut in [(s, e, r_link, trim)] + [
+                (a, b, r, None) for a, b, r in _side_capsules(ctx, j)]:
+            need = r - ctx.params.max_link_depth
+            # a capsule that may only sink less than its radius (need > 0) is the exact
+            # outside distance; a deeper allowance needs the signed depth
+            if _static_greater(r, ctx.params.max_link_depth):
+                ok = ok & jnp.all(obj.segment_gap2_c(a, b, cut) >= jnp.square(need))
+            else:
+                ok = ok & jnp.all(obj.segment_signed_distance_c(a, b, cut) >= need)
     return ok
 
 

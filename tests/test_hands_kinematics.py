@@ -171,6 +171,12 @@ def test_salisbury_declares_roles_and_palm_and_tree_map_keeps_them():
     (dict(roles=None, palm_planes=np.zeros((1, 1, 3))), "palm_planes"),
     (dict(palm_planes=[[[0, 0, 0, 1.0]]]), "non-zero normals"),
     (dict(link_radius=[0.1, 0.1]), "link_radius"),
+    (dict(link_sides=np.zeros((1, 2, 1, 3))), "link_sides"),
+    (dict(link_sides=np.full((1, 2, 1, 2, 3), np.nan)), "link_sides"),
+    (dict(link_sides=np.zeros((1, 2, 1, 2, 3)), link_side_radius=np.zeros((1, 2))),
+     "link_side_radius"),
+    (dict(link_sides=np.zeros((1, 2, 1, 2, 3)), link_side_radius=-np.ones((1, 2, 1))),
+     "link_side_radius"),
 ])
 def test_make_hand_validates_palm_roles_and_radii(bad, match):
     from jaxgrasp.hands import FingerRoles
@@ -183,12 +189,17 @@ def test_make_hand_validates_palm_roles_and_radii(bad, match):
     with pytest.raises(ValueError, match=match):
         make_hand(**kw)
     with pytest.raises(ValueError, match="distinct fingers"):
-        make_hand(**{**kw, "palm_planes": None, "link_radius": 0.1,
-                     "roles": FingerRoles(thumb=3)})
+        make_hand(**{**kw, "palm_planes": None, "link_radius": 0.1, "link_sides": None,
+                     "link_side_radius": None, "roles": FingerRoles(thumb=3)})
+
+
+SIDES = 0.12  # in, the side capsules' offset across the links of fingers 0 and 3
 
 
 def _four_finger_hand(roles=None):
-    """Four fingers of 2, 3, 2 and 2 joints (padded to 3) around a box-shaped palm."""
+    """Four fingers of 2, 3, 2 and 2 joints (padded to 3) around a box-shaped palm; the
+    links of fingers 0 and 3 are box-like (side capsules ``SIDES`` either side along y and a
+    thin one along an edge)."""
     from jaxgrasp.hands import Finger, hand_from_fingers
 
     fingers = []
@@ -196,11 +207,17 @@ def _four_finger_hand(roles=None):
         n = 3 if k == 1 else 2
         axes = [[0, 1, 0]] * n if n == 2 else [[0, 0, 1], [0, 1, 0], [0, 1, 0]]
         offsets = [[0, 0, 0.2], [0, 0, 1.5]] if n == 2 else [[0, 0, 0.2], [0, 0, 0], [0, 0, 1.5]]
+        sides = side_r = None
+        if k in (0, 3):  # two sides of the link's radius, one thin edge
+            sides = [[[[0, s * SIDES, 0], [0, s * SIDES, length]] for s in (1, -1)]
+                     + [[[0.1, 0.2, 0], [0.1, 0.2, length]]] for length in (1.5, 1.0)]
+            side_r = [[0.2 + 0.01 * k] * 2 + [0.06]] * 2
         fingers.append(Finger(
             base_position=[x, y, 0.0], joint_axes=axes, joint_offsets=offsets,
             tip_offset=[0, 0, 1.2], lower=[-1.2] * n, upper=[1.2] * n,
             link_radius=0.2 + 0.01 * k, fingertip_radius=0.3 + 0.01 * k,
-            base_rotation=rot_z_deg(180.0 if x > 0 else 0.0)))
+            base_rotation=rot_z_deg(180.0 if x > 0 else 0.0), link_sides=sides,
+            link_side_radius=side_r))
     palm = [[[0, 0, 1, 0.0], [0, 0, -1, 0.5], [1, 0, 0, 1.5], [-1, 0, 0, 1.5],
              [0, 1, 0, 1.2], [0, -1, 0, 1.2]]]
     return hand_from_fingers(fingers, palm_planes=palm, roles=roles), fingers
@@ -215,6 +232,12 @@ def rot_z_deg(deg):
 def test_hand_from_fingers_pads_without_changing_the_chains():
     hand, fingers = _four_finger_hand()
     assert hand.lower.shape == (4, 3) and hand.link_radius.shape == (4, 3)
+    sides = np.asarray(hand.link_sides)
+    assert sides.shape == (4, 3, 3, 2, 3) and hand.link_side_radius.shape == (4, 3, 3)
+    assert not sides[[1, 2]].any() and not sides[[0, 3], 0].any()  # none; the padding
+    np.testing.assert_allclose(sides[0, 1:], np.asarray(fingers[0].link_sides), atol=1e-7)
+    np.testing.assert_allclose(hand.link_side_radius[3, 1:], fingers[3].link_side_radius,
+                               atol=1e-7)
     np.testing.assert_array_equal(hand.lower[0, 0], 0.0)
     np.testing.assert_array_equal(hand.upper[0, 0], 0.0)  # the padding joint is fixed
     rng = np.random.default_rng(5)
@@ -261,6 +284,71 @@ def test_any_hand_runs_through_the_fitness_jit_vmap_equal_plain():
     # no roles: the layout rules do not apply, the others do
     assert np.all(np.asarray(batched[1]["finger_order"]))
     assert np.all(np.asarray(batched[1]["thumb_opposition"]))
+
+
+def _box_sdf(x, half):
+    """Signed distance (float64) of points ``x [..., 3]`` to an axis-aligned box at 0."""
+    d = np.abs(x) - half
+    out = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+    return out + np.minimum(d.max(-1), 0.0)
+
+
+def test_link_penetration_with_sides_against_sampled_capsules():
+    """The link-penetration rule of a hand with side capsules equals a float64 reference:
+    every link's axis and side axes (``p_j + R_j v``) sampled finely, their smallest signed
+    distance to the box at least their capsule's radius less ``max_link_depth``; genomes
+    within the sampling's error of the threshold are left out."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+    from jaxgrasp.objects import Box
+
+    hand, _ = _four_finger_hand()
+    half = np.array([0.4, 0.4, 0.2])
+    box = Box(2 * half, position=(0.0, 0.0, 2.4))
+    params = fit.FitnessParams(sphere_radius=0.3)
+    rng = np.random.default_rng(12)
+    q = rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper), (256, 4, 3))
+    ok = jax.jit(jax.vmap(lambda q: rules.rule_link_penetration(
+        fit.make_context(hand, q, box, params))))(jnp.asarray(q, jnp.float32))
+    kin = jax.tree.map(lambda a: np.asarray(a, np.float64),
+                       FK(hand, jnp.asarray(q, jnp.float32)))
+    sides = np.asarray(hand.link_sides, np.float64)
+    side_r = np.asarray(hand.link_side_radius, np.float64)
+    radius = np.asarray(hand.link_radius, np.float64)
+    tip_r = np.asarray(hand.fingertip_radius, np.float64)
+    t = np.linspace(0.0, 1.0, 801)[:, None]
+    margin = np.zeros(len(q))
+    for i in range(len(q)):
+        worst = np.inf
+        for f in range(4):
+            for j in range(3):
+                a, b = kin.segment_starts[i, f, j], kin.segment_ends[i, f, j]
+                if np.linalg.norm(b - a) < 1e-9:
+                    continue
+                axes = []
+                if j == 2:  # the distal axis stops where the fingertip sphere covers it
+                    trim = np.sqrt(max(tip_r[f] ** 2 - radius[f, j] ** 2, 0.0))
+                    length = np.linalg.norm(b - a)
+                    b = a + (b - a) * max(length - trim, 0.0) / length
+                axes.append((a, b, radius[f, j]))
+                for s in range(sides.shape[2]):
+                    if sides[f, j, s].any():
+                        r = kin.link_rotations[i, f, j]
+                        axes.append(tuple(kin.joint_positions[i, f, j] + r @ v
+                                          for v in sides[f, j, s]) + (side_r[f, j, s],))
+                for a, b, rs in axes:
+                    pts = a + t * (b - a) - np.array([0.0, 0.0, 2.4])
+                    worst = min(worst, _box_sdf(pts, half).min()
+                                - (rs - params.max_link_depth))
+        margin[i] = worst
+    clear = np.abs(margin) > 2e-3
+    assert clear.sum() > 200 and 0 < int(np.sum(margin[clear] >= 0)) < clear.sum()
+    np.testing.assert_array_equal(np.asarray(ok)[clear], margin[clear] >= 0)
+    # the sides matter: some genomes pass without them and fail with them
+    plain = jax.jit(jax.vmap(lambda q: rules.rule_link_penetration(
+        fit.make_context(hand._replace(link_sides=None), q, box, params))))(
+        jnp.asarray(q, jnp.float32))
+    assert np.any(np.asarray(plain) & ~np.asarray(ok))
 
 
 def test_roles_free_hand_gets_the_generic_rules():

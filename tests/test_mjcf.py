@@ -467,6 +467,128 @@ def test_rules_for_many_fingers(name):
     assert 0 < int(np.sum(ok)) < len(qs)
 
 
+def _box_links(hand, model):
+    """``(f, j, geom)`` of every box collision geom on the body of a link's joint."""
+    out = []
+    for f, names in enumerate(hand.info.joint_names):
+        for j, n in enumerate(names):
+            if n is None:
+                continue
+            body = model.jnt_bodyid[_jid(model, n)]
+            out += [(f, j, g) for g in range(model.ngeom) if model.geom_bodyid[g] == body
+                    and model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+                    and (model.geom_contype[g] or model.geom_conaffinity[g])]
+    return out
+
+
+def test_link_sides_fill_out_the_link_boxes():
+    """The Allegro's link boxes against their capsules (the link's axis capsule and side
+    capsules, posed by forward_kinematics) at random poses, from MuJoCo's geom poses: the
+    side capsules lie inside the box's cross-section, both wide side faces' centres are on a
+    side capsule's surface, and every long edge lies at most ``rho (sqrt 2 - 1)`` outside
+    them."""
+    hand, model = load("allegro")
+    data = mujoco.MjData(model)
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, hand.info.root_body)
+    scale = 1.0 / METRES_PER_INCH
+    sides = np.asarray(hand.link_sides, float)
+    side_r = np.asarray(hand.link_side_radius, float)
+    radius = np.asarray(hand.link_radius, float)
+    boxes = _box_links(hand, model)
+    assert len(boxes) == 16
+    tol = 1e-4 * scale
+    for q in _random_q(hand, 4, seed=3):
+        kin = jax.tree.map(np.asarray, forward_kinematics(hand, jnp.asarray(q, jnp.float32)))
+        data.qpos[:] = mjcf.qpos_of(model, hand, q)
+        mujoco.mj_kinematics(model, data)
+        p, r = data.xpos[root], data.xmat[root].reshape(3, 3)
+        for f, j, g in boxes:
+            rot = r.T @ data.geom_xmat[g].reshape(3, 3)
+            centre = r.T @ (data.geom_xpos[g] - p) * scale
+            half = model.geom_size[g] * scale
+            caps = [(kin.segment_starts[f, j], kin.segment_ends[f, j], radius[f, j])] + [
+                tuple(kin.joint_positions[f, j] + kin.link_rotations[f, j] @ v
+                      for v in sides[f, j, i]) + (side_r[f, j, i],)
+                for i in range(sides.shape[2]) if np.any(sides[f, j, i])]
+            k = int(np.argmax(np.abs(rot.T @ (kin.segment_ends[f, j]
+                                               - kin.segment_starts[f, j]))))
+            narrow, wide = sorted((i for i in range(3) if i != k), key=lambda i: half[i])
+
+            def outside(x, caps=caps):  # signed distance of x to the capsules' union
+                return min(_point_segment(x, a, b) - rs for a, b, rs in caps)
+
+            for a, b, rs in caps[1:]:
+                for e in (a, b):
+                    local = rot.T @ (e - centre)
+                    assert abs(local[narrow]) + rs <= half[narrow] + tol
+                    assert abs(local[wide]) + rs <= half[wide] + tol
+            for sign in (1.0, -1.0):  # a side capsule's surface passes through it
+                face = centre + sign * half[wide] * rot[:, wide]
+                assert min(abs(_point_segment(face, a, b) - rs) for a, b, rs in caps[1:]) < tol
+            rho = 0.25 * half[narrow]
+            for s1 in (1.0, -1.0):
+                for s2 in (1.0, -1.0):
+                    edge = centre + s1 * half[narrow] * rot[:, narrow] \
+                        + s2 * half[wide] * rot[:, wide]
+                    assert outside(edge) <= rho * (math.sqrt(2) - 1) + tol
+
+
+def _point_segment(x, a, b):
+    t = np.clip(np.dot(x - a, b - a) / max(np.dot(b - a, b - a), 1e-30), 0.0, 1.0)
+    return float(np.linalg.norm(x - (a + t * (b - a))))
+
+
+def test_link_penetration_sees_a_box_links_side_face():
+    """A slab pressed into the side face of the Allegro middle finger's medial link box:
+    MuJoCo's distance between the two boxes is the pressed depth, and the link-penetration
+    rule rejects 2 mm (over its 1/32 in allowance) and accepts a 0.5 mm gap, though the
+    link's capsule (radius = the box's smaller half-extent) reaches neither."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+
+    hand, model = load("allegro")
+    data = mujoco.MjData(model)
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, hand.info.root_body)
+    scale = 1.0 / METRES_PER_INCH
+    f = hand.info.fingertip_names.index("mf_distal")
+    (g,) = [g for ff, j, g in _box_links(hand, model) if ff == f and j == 2]
+    q = np.clip(np.full(hand.lower.shape, 0.3), hand.lower, hand.upper)
+    data.qpos[:] = mjcf.qpos_of(model, hand, q)
+    mujoco.mj_kinematics(model, data)
+    p, r = data.xpos[root], data.xmat[root].reshape(3, 3)
+    rot = r.T @ data.geom_xmat[g].reshape(3, 3)
+    centre = r.T @ (data.geom_xpos[g] - p)
+    half = model.geom_size[g]
+    wide = int(np.argmax(half[:2]))  # the box's length is its z
+    slab = np.array([half[0], half[1], half[2]]) * 0.5
+    slab[wide] = 0.002
+    params = default_params(hand)
+    for depth, ok in ((0.002, False), (-0.0005, True)):
+        pos = centre + (half[wide] + slab[wide] - depth) * rot[:, wide]
+        spec = mujoco.MjSpec()
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=slab,
+                                pos=pos, quat=_quat_of(rot))
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=half,
+                                pos=centre, quat=_quat_of(rot))
+        m2 = spec.compile()
+        d2 = mujoco.MjData(m2)
+        mujoco.mj_forward(m2, d2)
+        dist = mujoco.mj_geomDistance(m2, d2, 0, 1, 0.01, None)
+        np.testing.assert_allclose(dist, -depth, atol=1e-6)
+        box = jaxgrasp.Box(size=2 * slab * scale, position=pos * scale, rotation=rot)
+        ctx = fit.make_context(hand, jnp.asarray(q, jnp.float32), box, params)
+        assert bool(rules.rule_link_penetration(ctx)) is ok, depth
+        no_sides = fit.make_context(hand._replace(link_sides=None),
+                                    jnp.asarray(q, jnp.float32), box, params)
+        assert bool(rules.rule_link_penetration(no_sides))
+
+
+def _quat_of(rot):
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).ravel())
+    return quat
+
+
 def test_root_override():
     path = _coupled_path(_tmp())
     with pytest.warns(UserWarning, match="wrist"):
