@@ -418,33 +418,48 @@ def rule_palm(ctx: GraspContext) -> jax.Array:
     return links_ok & tips_ok
 
 
-def _side_capsules(ctx: GraspContext, j: int) -> list[tuple[tuple, tuple, object]]:
-    """The side capsules ``(a, b, radius)`` of link ``j`` (``hand.link_sides``; the axis
-    ends ``p_j + R_j v``, components of ``[F]`` arrays, hand frame; ``radius [F]``, in);
-    sides that are zero for every finger of a hand known at trace time are left out."""
+def _side_capsules(ctx: GraspContext, j: int):
+    """The side capsules of link ``j`` (``hand.link_sides``) as one flat set ``(a, b,
+    radius)``: axis ends ``p_j + R_j v`` (components of ``[F' * S]`` arrays, hand frame) and
+    radii ``[F' * S]`` (in), or ``None`` when the link has none.  In a hand known at trace
+    time only the ``F'`` fingers with a side on this link are computed (a Shadow hand's one
+    box link costs one finger, not five), and an empty slot is a sphere of the link's radius
+    at its joint (inside its axis capsule); flat sets concatenate into one distance call.
+    """
     sides = ctx.hand.link_sides
     if sides is None:
-        return []
+        return None
     known = static_value(sides)
     radii = static_value(ctx.hand.link_side_radius)
-    radii = ctx.hand.link_side_radius if radii is None else radii
     p = kin_parts(ctx)
     pj, rj = p.joints[j], p.rotations[j]
-    r_link = _link_radius(ctx.hand, slice(None), j)
-    out = []
-    for i in range(sides.shape[2]):
-        ends, r_side = (known if known is not None else sides)[:, j, i], radii[:, j, i]
-        if known is not None:
-            present = np.any(ends, axis=(1, 2))
-            if not present.any():
-                continue
-            if isinstance(r_link, (np.ndarray, np.generic, float)):
-                # a finger without this side: a sphere of the link's radius at its joint,
-                # inside its axis capsule (so the slot keeps one static radius test)
-                r_side = np.where(present, r_side, np.broadcast_to(r_link, present.shape))
-        out.append(tuple(tuple(pj[r] + sum(rj[r][c] * ends[:, e, c] for c in range(3))
-                               for r in range(3)) for e in range(2)) + (r_side,))
-    return out
+    if known is not None and radii is not None:
+        ends, r_side = known[:, j], radii[:, j]  # [F, S, 2, 3], [F, S]
+        slot = np.any(ends, axis=(2, 3))
+        (fingers,) = np.nonzero(slot.any(axis=1))
+        if len(fingers) == 0:
+            return None
+        ends, r_side, slot = ends[fingers], r_side[fingers], slot[fingers]
+        r_link = _link_radius(ctx.hand, slice(None), j)
+        if isinstance(r_link, (np.ndarray, np.generic, float)):
+            r_link = np.broadcast_to(r_link, (len(known),))[fingers]
+            r_side = np.where(slot, r_side, r_link[:, None])
+
+        def take(x):
+            x = x[fingers] if np.ndim(x) else x
+            return x[:, None] if np.ndim(x) else x
+    else:  # traced sides: every finger, every slot
+        ends, r_side = sides[:, j], ctx.hand.link_side_radius[:, j]
+
+        def take(x):
+            return x[:, None] if np.ndim(x) else x
+
+    def point(e):
+        return tuple(jnp.ravel(take(pj[r]) + sum(take(rj[r][c]) * ends[..., e, c]
+                                                  for c in range(3))) for r in range(3))
+
+    return point(0), point(1), (np.ravel(r_side) if isinstance(r_side, np.ndarray)
+                                 else jnp.ravel(r_side))
 
 
 def _static_greater(x, y) -> bool:
@@ -471,11 +486,12 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
     edges) take the same test with their own radii, untrimmed, so that no face or edge of a
     box link sinks deeper than the allowance either.
     """
-    obj, hand = ctx.obj, ctx.hand
+    hand = ctx.hand
     starts, ends = _segments(ctx)
     lengths = static_link_lengths(hand)
     ok = jnp.asarray(True)
     last = len(starts) - 1
+    sides = []
     for j, (s, e) in enumerate(zip(starts, ends, strict=True)):
         if j < last and lengths is not None and np.all(lengths[:, j] == 0.0):
             continue  # a point link (Salisbury yaw) is the start of the next link
@@ -484,16 +500,29 @@ def rule_link_penetration(ctx: GraspContext) -> jax.Array:
         if j == last:  # stop where the fingertip sphere covers the capsule
             trim = jnp.sqrt(jnp.maximum(jnp.square(hand.fingertip_radius)
                                         - jnp.square(r_link), 0.0))
-        for a, b, r, cut in [(s, e, r_link, trim)] + [
-                (a, b, r, None) for a, b, r in _side_capsules(ctx, j)]:
-            need = r - ctx.params.max_link_depth
-            # a capsule that may only sink less than its radius (need > 0) is the exact
-            # outside distance; a deeper allowance needs the signed depth
-            if _static_greater(r, ctx.params.max_link_depth):
-                ok = ok & jnp.all(obj.segment_gap2_c(a, b, cut) >= jnp.square(need))
-            else:
-                ok = ok & jnp.all(obj.segment_signed_distance_c(a, b, cut) >= need)
+        ok = ok & _capsules_clear(ctx, s, e, r_link, trim)
+        sides.append(_side_capsules(ctx, j))
+    sides = [x for x in sides if x is not None]
+    if sides:  # every link's side capsules in one vectorised call
+        a, b = (tuple(jnp.concatenate([x[k][i] for x in sides]) for i in range(3))
+                for k in (0, 1))
+        radius = (np.concatenate([x[2] for x in sides])
+                  if all(isinstance(x[2], np.ndarray) for x in sides)
+                  else jnp.concatenate([x[2] for x in sides]))
+        ok = ok & _capsules_clear(ctx, a, b, radius, None)
     return ok
+
+
+def _capsules_clear(ctx: GraspContext, a, b, radius, trim) -> jax.Array:
+    """True when no capsule ``a -> b`` of ``radius`` sinks deeper than ``max_link_depth``.
+
+    A capsule that may only sink less than its radius (``need > 0``, known at trace time) is
+    the exact outside distance; a deeper allowance needs the signed depth.
+    """
+    need = radius - ctx.params.max_link_depth
+    if _static_greater(radius, ctx.params.max_link_depth):
+        return jnp.all(ctx.obj.segment_gap2_c(a, b, trim) >= jnp.square(need))
+    return jnp.all(ctx.obj.segment_signed_distance_c(a, b, trim) >= need)
 
 
 def _palm_ok_batched(ctx: GraspContext, planes: np.ndarray, ends, exempt) -> jax.Array:
