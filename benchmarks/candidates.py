@@ -1,7 +1,7 @@
 """Candidate grasps that hold: ``jaxgrasp.run --candidates K`` over many cases and seeds.
 
     python -m benchmarks.candidates [--hand NAME_OR_MJCF] [--objective hold]
-        [--weights NAME=VALUE ...] [--candidates 32] [--candidate-distance 0.2]
+        [--weights NAME=VALUE ...] [--model-kp KP] [--candidates 32] [--candidate-distance 0.2]
         [--wrist fixed|free] [--seeds 4] [--presets ...]
         [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
         [--population 400] [--restarts 1] [--processes N] [--json FILE]
@@ -86,7 +86,13 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
                                       cfg.restarts)
         wall = time.perf_counter() - t
     t = time.perf_counter()
+    physics = None
+    if settings.get("model_kp") is not None:
+        from jaxgrasp.physics import ValidationConfig
+
+        physics = ValidationConfig(model_kp=settings["model_kp"])
     found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
+                             config=physics,
                              archive=archive)
     phys = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
@@ -156,6 +162,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--objective", default="hold", help="the objective (default hold)")
     p.add_argument("--weights", nargs="+", default=[], metavar="NAME=VALUE",
                    help="override single weights of the objective (as jaxgrasp.run)")
+    p.add_argument("--model-kp", type=float, default=None, metavar="KP",
+                   help="the hold test's gain of a model hand's position servos, N m/rad "
+                   "(default: the model's own)")
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,
@@ -218,6 +227,10 @@ def main(argv=None) -> int:
         print(f"benchmarks.candidates: error: unknown objective {args.objective!r}; "
               f"objectives: {', '.join(OBJECTIVES)}", file=sys.stderr)
         return 2
+    if args.model_kp is not None and not (math.isfinite(args.model_kp) and args.model_kp > 0):
+        print(f"benchmarks.candidates: error: --model-kp must be a positive number, got "
+              f"{args.model_kp}", file=sys.stderr)
+        return 2
     weights = {}
     for item in args.weights:
         name, _, value = item.partition("=")
@@ -247,7 +260,7 @@ def main(argv=None) -> int:
                     generations=args.generations, population=args.population,
                     restarts=args.restarts, processes=max(1, args.processes),
                     seeds=args.seeds, sphere_radius=None, max_penetration=None,
-                    weights=weights or None)
+                    weights=weights or None, model_kp=args.model_kp)
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     info = common.machine_info()

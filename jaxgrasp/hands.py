@@ -200,9 +200,9 @@ class Hand(NamedTuple):
         link_sides: ``None`` or ``[F, J, S, 2, 3]``: up to ``S`` more capsules per link
             (their axes' two ends in the frame of link ``j``, relative to joint ``j``, in),
             for a link that its axis capsule does not fill out (a box link: two side
-            capsules of the link's radius reaching its wide side faces and four thin ones
-            along its long edges).  A side whose ends are both zero is none.  Only the
-            object-penetration rule reads them.
+            capsules reaching its wide side faces and four thin ones along its long
+            edges).  A side whose ends are both zero is none.  Only the object-penetration
+            rule reads them.
         link_side_radius: ``None`` or ``[F, J, S]`` the radius of each side capsule, in.
         roles: :class:`FingerRoles` (static).
         info: :class:`HandInfo` (static): the model the hand comes from, joint names and

@@ -94,6 +94,8 @@ class ValidationConfig:
     solref: tuple[float, float] = (0.008, 1.0)
     solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.0001, 0.5, 2.0)
     kp: float = 5.0                         # N m / rad, position actuators (DexGraspBench kp 5)
+    # N m / rad: the gain of a model hand's position servos; None keeps the model's own
+    model_kp: float | None = None
     joint_damping: float = 0.3              # N m s / rad (treated implicitly by implicitfast)
     armature: float = 0.005                 # kg m^2, keeps kp stable at dt = 4 ms
     pregrasp_distance: float = 0.25         # in, fingertips start this far back from the grasp
@@ -803,6 +805,15 @@ def _spec(desc: HandDesc) -> mujoco.MjSpec:
     return mujoco.MjSpec.from_file(value) if kind == "file" else mujoco.MjSpec.from_string(value)
 
 
+def _set_servo_gain(spec: mujoco.MjSpec, kp: float) -> None:
+    """Every position servo of ``spec`` (force ``kp_a (ctrl - length)``: a gain ``kp_a > 0``
+    with the bias ``-kp_a`` on the length) gets the gain ``kp``; other actuators stay."""
+    for act in spec.actuators:
+        gain, bias = act.gainprm[0], act.biasprm[1]
+        if gain > 0.0 and bias == -gain:
+            act.gainprm[0], act.biasprm[1] = kp, -kp
+
+
 def _fix_root(spec: mujoco.MjSpec, root_body: str | None) -> None:
     """Deletes the free joints of ``root_body`` and of the bodies above it (every free joint
     when ``root_body`` is ``None``): the hand is fixed in the world."""
@@ -850,6 +861,8 @@ def scene_spec(desc: HandDesc, obj_rec: dict | None = None, angles: dict | None 
     cfg = config or ValidationConfig()
     spec = _spec(desc)
     _fix_root(spec, desc.root_body)
+    if cfg.model_kp is not None:
+        _set_servo_gain(spec, cfg.model_kp)
     spec.option.timestep = cfg.timestep
     spec.option.gravity = [0.0, 0.0, 0.0]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST

@@ -252,13 +252,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help=f"fingertip squeeze travel towards the object, in (default "
                         f"{d.squeeze_depth})")
     p.add_argument("--kp", type=float, default=d.kp,
-                   help=f"position-actuator stiffness, N m/rad (default {d.kp})")
+                   help=f"position-actuator stiffness of the built-in hand, N m/rad (default "
+                        f"{d.kp})")
+    p.add_argument("--model-kp", type=float, default=None,
+                   help="the gain of a model hand's position servos, N m/rad (default: the "
+                        "model's own)")
     p.add_argument("--force-per-mass", type=float, default=d.force_per_mass,
                    help=f"external force / object mass, N/kg (default {d.force_per_mass})")
     p.add_argument("--friction", type=float, default=d.friction[0],
                    help=f"sliding friction (default {d.friction[0]})")
     args = p.parse_args(argv)
-    cfg = d.replace(squeeze_depth=args.squeeze_depth, kp=args.kp,
+    if args.model_kp is not None and not (math.isfinite(args.model_kp) and args.model_kp > 0):
+        print(f"error: --model-kp must be a positive number, got {args.model_kp}",
+              file=sys.stderr)
+        return 2
+    cfg = d.replace(squeeze_depth=args.squeeze_depth, kp=args.kp, model_kp=args.model_kp,
                     force_per_mass=args.force_per_mass,
                     friction=(args.friction, d.friction[1]))
     try:

@@ -102,11 +102,11 @@ def test_candidates_smallest_setting(tmp_path):
     out = tmp_path / "c.json"
     assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
                             "--objective", "paper", "--weights", "epsilon=2",
-                            "--generations", "2", "--population", "24", "--candidates", "3",
-                            "--processes", "1", "--json", str(out)]) == 0
+                            "--model-kp", "3", "--generations", "2", "--population", "24",
+                            "--candidates", "3", "--processes", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0, 1]
-    assert doc["settings"]["weights"] == {"epsilon": 2.0}
+    assert doc["settings"]["weights"] == {"epsilon": 2.0} and doc["settings"]["model_kp"] == 3
     cfg = candidates._config("paper", doc["cases"][0], doc["settings"])  # what each search ran
     assert cfg.weights == {"epsilon": 2.0} and cfg.objective == "paper"
     for r in doc["runs"]:
@@ -129,6 +129,8 @@ def test_candidates_smallest_setting(tmp_path):
     assert json.loads(out.read_text()) == json.loads(stored)
     assert candidates.main(["--table", str(tmp_path / "none.json")]) == 2
     assert candidates.main(["--candidates", "0", "--json", str(out)]) == 2
+    for kp in ("0", "-2", "nan"):
+        assert candidates.main(["--model-kp", kp, "--json", str(tmp_path / "bad.json")]) == 2
     for bad in ("epsilon", "epsilon=x", "nope=1"):
         assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "1",
                                 "--weights", bad, "--json", str(tmp_path / "bad.json")]) == 2

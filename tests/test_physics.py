@@ -187,6 +187,16 @@ def test_cli_bad_input_is_one_line_error(tmp_path, capsys, payload, message):
     assert err.startswith("error:") and message in err and "\n" not in err
 
 
+@pytest.mark.parametrize("value", ["0", "-1", "nan"])
+def test_cli_bad_model_kp_is_one_line_error(tmp_path, capsys, value):
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"joint_angles": pinch().tolist(), "object": {
+        "size": BOX["size"], "position": BOX["position"]}}))
+    assert main([str(path), "--model-kp", value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "--model-kp" in err and "\n" not in err
+
+
 def test_cli_subprocess_no_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "jaxgrasp.validate", str(tmp_path / "x.json")],
                        capture_output=True, text=True, timeout=120)

@@ -410,6 +410,29 @@ def test_tendon_actuator_target_is_the_tendon_length(tmp_path):
     assert d.ctrl[a] == pytest.approx(ALLEGRO_CLOSED[0, 2] + 0.5 * ALLEGRO_CLOSED[0, 3])
 
 
+def test_model_kp_sets_every_position_servo_and_nothing_else(tmp_path):
+    """``ValidationConfig(model_kp=)`` gives the scene's position servos that gain (force
+    ``kp (ctrl - q)``: gain and bias together); ``None`` keeps the model's own; a motor stays."""
+    spec = mujoco.MjSpec.from_file(str(ALLEGRO))
+    spec.add_actuator(name="ff_motor", target="ffj0", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    path = tmp_path / "allegro_motor.xml"
+    path.write_text(spec.to_xml())
+    hand = allegro_hand()
+    hand = hand._replace(info=hand.info.__class__(**{**hand.info.__dict__,
+                                                     "model_path": str(path)}))
+    desc = P.hand_desc(hand)
+    own = P.scene_spec(desc).compile()
+    kp2 = P.scene_spec(desc, config=P.ValidationConfig(model_kp=2.0)).compile()
+    motor = mujoco.mj_name2id(own, mujoco.mjtObj.mjOBJ_ACTUATOR, "ff_motor")
+    servos = [a for a in range(own.nu) if a != motor]
+    assert len(servos) == 16
+    np.testing.assert_array_equal(own.actuator_gainprm[servos, 0], 1.0)  # Menagerie's kp
+    np.testing.assert_array_equal(kp2.actuator_gainprm[servos, 0], 2.0)
+    np.testing.assert_array_equal(kp2.actuator_biasprm[servos, 1], -2.0)
+    np.testing.assert_array_equal(kp2.actuator_gainprm[motor], own.actuator_gainprm[motor])
+    np.testing.assert_array_equal(kp2.actuator_biasprm[motor], own.actuator_biasprm[motor])
+
+
 # ----------------------------------------------------------------------------- Shadow
 @needs_shadow
 def test_shadow_scene_fixed_wrist_and_object_pose():
