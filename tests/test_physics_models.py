@@ -173,6 +173,14 @@ def allegro_hand(couplings=()):
     return hand._replace(info=info)
 
 
+def allegro_variant(spec, path: Path):
+    """:func:`allegro_hand` on ``spec`` (an edited Allegro model), written to ``path``."""
+    path.write_text(spec.to_xml())
+    hand = allegro_hand()
+    return hand._replace(info=hand.info.__class__(**{**hand.info.__dict__,
+                                                     "model_path": str(path)}))
+
+
 def shadow_info(wrist=(0.3, -0.2)) -> HandInfo:
     model = mujoco.MjModel.from_xml_path(str(SHADOW))
     chains = finger_chains(model, "rh_palm")
@@ -399,11 +407,7 @@ def test_tendon_actuator_target_is_the_tendon_length(tmp_path):
     act = spec.add_actuator(name="ff_tendon", target="ff_coupled",
                             trntype=mujoco.mjtTrn.mjTRN_TENDON)
     act.set_to_position(kp=1.0)
-    path = tmp_path / "allegro_tendon.xml"
-    path.write_text(spec.to_xml())
-    hand = allegro_hand()
-    hand = hand._replace(info=hand.info.__class__(**{**hand.info.__dict__,
-                                                     "model_path": str(path)}))
+    hand = allegro_variant(spec, tmp_path / "allegro_tendon.xml")
     m = P.model_from_hand(hand)
     d = P.posed_data(m, hand, ALLEGRO_CLOSED)
     a = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "ff_tendon")
@@ -415,12 +419,7 @@ def test_model_kp_sets_every_position_servo_and_nothing_else(tmp_path):
     ``kp (ctrl - q)``: gain and bias together); ``None`` keeps the model's own; a motor stays."""
     spec = mujoco.MjSpec.from_file(str(ALLEGRO))
     spec.add_actuator(name="ff_motor", target="ffj0", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-    path = tmp_path / "allegro_motor.xml"
-    path.write_text(spec.to_xml())
-    hand = allegro_hand()
-    hand = hand._replace(info=hand.info.__class__(**{**hand.info.__dict__,
-                                                     "model_path": str(path)}))
-    desc = P.hand_desc(hand)
+    desc = P.hand_desc(allegro_variant(spec, tmp_path / "allegro_motor.xml"))
     own = P.scene_spec(desc).compile()
     kp2 = P.scene_spec(desc, config=P.ValidationConfig(model_kp=2.0)).compile()
     motor = mujoco.mj_name2id(own, mujoco.mjtObj.mjOBJ_ACTUATOR, "ff_motor")
