@@ -85,15 +85,14 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
         state, archive = run_archived(search, jax.random.key(seed), cfg.chunk, k, dist,
                                       cfg.restarts)
         wall = time.perf_counter() - t
-    t = time.perf_counter()
     physics = None
     if settings.get("model_kp") is not None:
         from jaxgrasp.physics import ValidationConfig
 
         physics = ValidationConfig(model_kp=settings["model_kp"])
+    t = time.perf_counter()
     found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
-                             config=physics,
-                             archive=archive)
+                             config=physics, archive=archive)
     phys = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
     return dict(case=case["name"], seed=seed, candidates=len(found), holding=sum(holds),
