@@ -433,6 +433,7 @@ def _side_capsules(ctx: GraspContext, j: int):
     radii = static_value(ctx.hand.link_side_radius)
     p = kin_parts(ctx)
     pj, rj = p.joints[j], p.rotations[j]
+    fingers = slice(None)  # traced sides: every finger, every slot
     if known is not None and radii is not None:
         ends, r_side = known[:, j], radii[:, j]  # [F, S, 2, 3], [F, S]
         slot = np.any(ends, axis=(2, 3))
@@ -444,15 +445,11 @@ def _side_capsules(ctx: GraspContext, j: int):
         if isinstance(r_link, (np.ndarray, np.generic, float)):
             r_link = np.broadcast_to(r_link, (len(known),))[fingers]
             r_side = np.where(slot, r_side, r_link[:, None])
-
-        def take(x):
-            x = x[fingers] if np.ndim(x) else x
-            return x[:, None] if np.ndim(x) else x
-    else:  # traced sides: every finger, every slot
+    else:
         ends, r_side = sides[:, j], ctx.hand.link_side_radius[:, j]
 
-        def take(x):
-            return x[:, None] if np.ndim(x) else x
+    def take(x):  # a finger component [F] as [F', 1], against the slots [F', S]
+        return x[fingers][:, None] if np.ndim(x) else x
 
     def point(e):
         return tuple(jnp.ravel(take(pj[r]) + sum(take(rj[r][c]) * ends[..., e, c]
