@@ -5,7 +5,9 @@
         [--wrist fixed|free] [--seeds 4] [--presets ...]
         [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
         [--population 400] [--restarts 1] [--processes N] [--json FILE]
+        [--squeeze-depth IN] [--pregrasp-distance IN] [--friction MU]
     python -m benchmarks.candidates --table FILE
+    python -m benchmarks.candidates --revalidate FILE [hold-test flags] --json OUT
 
 For every case (the cases of :mod:`benchmarks.quality`: presets, random boxes, primitives,
 meshes) and seed it runs ONE search as ``python -m jaxgrasp.run --candidates K`` does
@@ -31,8 +33,11 @@ Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a
 every candidate's record (:func:`slim_record`) with the machine, versions and settings,
 written after every search: ``--json FILE``, by default
 ``benchmarks/results/candidates[-HAND]_<device>.json``.  ``--table FILE`` recomputes the
-tables of a stored run from its records (and rewrites its ``summary`` and
-``table_markdown``) without searching.
+tables of a stored run from its records (and rewrites its ``summary``, ``table_markdown``
+and ``touching_markdown``: the candidates by fingertips touching) without searching.
+``--revalidate FILE`` hold-tests a stored run's candidates again with the hold-test flags
+given (``--model-kp``, ``--squeeze-depth``, ``--pregrasp-distance``, ``--friction``; the others
+as the run had them): the same grasps, new verdicts and tables, written to ``--json OUT``.
 """
 
 from __future__ import annotations
@@ -85,11 +90,7 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
         state, archive = run_archived(search, jax.random.key(seed), cfg.chunk, k, dist,
                                       cfg.restarts)
         wall = time.perf_counter() - t
-    physics = None
-    if settings.get("model_kp") is not None:
-        from jaxgrasp.physics import ValidationConfig
-
-        physics = ValidationConfig(model_kp=settings["model_kp"])
+    physics = physics_config(settings)
     t = time.perf_counter()
     found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
                              config=physics, archive=archive)
@@ -105,11 +106,56 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
 def slim_record(rec: dict) -> dict:
     """A candidate's record (:func:`jaxgrasp.config.candidate_record`) without what repeats
     (joints by name, the fitness components, the hold test's per-direction detail)."""
-    phys = rec.get("physics") or {}
+    return {**{k: v for k, v in rec.items() if k not in ("joints", "components", "physics")},
+            "physics": slim_physics(rec.get("physics") or {})}
+
+
+def slim_physics(phys: dict) -> dict:
+    """A hold test's verdict (``ValidationResult.to_dict()``) without the per-direction
+    numbers and squeeze targets; ``failed``: the directions that did not pass."""
     keep = ("success", "max_penetration_mm", "max_penetration_body", "fingers_in_contact",
             "fingers_in_contact_grasp", "squeeze_displacement", "stable")
-    return {**{k: v for k, v in rec.items() if k not in ("joints", "components", "physics")},
-            "physics": {k: phys[k] for k in keep if k in phys}}
+    out = {k: phys[k] for k in keep if k in phys}
+    if "directions" in phys:
+        out["failed"] = [k for k, v in phys["directions"].items() if not v["passed"]]
+    return out
+
+
+#: Hold-test settings the benchmark can change: ``ValidationConfig`` field -> (flag, unit).
+PHYSICS_FLAGS = {"model_kp": ("--model-kp", "N m/rad"),
+                 "squeeze_depth": ("--squeeze-depth", "in"),
+                 "pregrasp_distance": ("--pregrasp-distance", "in"),
+                 "friction": ("--friction", "")}
+
+
+def physics_config(settings: dict):
+    """The hold test's ``ValidationConfig`` of ``settings`` (its ``physics`` overrides and,
+    as older runs store it, ``model_kp``); ``None`` for the defaults."""
+    over = {**({"model_kp": settings["model_kp"]} if settings.get("model_kp") is not None
+               else {}), **(settings.get("physics") or {})}
+    if not over:
+        return None
+    from jaxgrasp.physics import ValidationConfig
+
+    d = ValidationConfig()
+    if "friction" in over:
+        over["friction"] = (float(over["friction"]), d.friction[1])
+    return d.replace(**over)
+
+
+def _physics_overrides(args) -> dict:
+    """The hold-test flags given (``PHYSICS_FLAGS``); ValueError on a value out of range."""
+    over = {}
+    for field, (flag, _) in PHYSICS_FLAGS.items():
+        value = getattr(args, field)
+        if value is None:
+            continue
+        least_ok = 0.0 if field in ("squeeze_depth", "pregrasp_distance") else None
+        if not math.isfinite(value) or (value < 0 if least_ok is not None else value <= 0):
+            kind = "a number >= 0" if least_ok is not None else "a positive number"
+            raise ValueError(f"{flag} must be {kind}, got {value}")
+        over[field] = value
+    return over
 
 
 def clean_holds(records: list[dict]) -> list[bool]:
@@ -164,6 +210,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--model-kp", type=float, default=None, metavar="KP",
                    help="the hold test's gain of a model hand's position servos, N m/rad "
                    "(default: the model's own)")
+    p.add_argument("--squeeze-depth", type=float, default=None, metavar="IN",
+                   help="the hold test's fingertip squeeze travel, in (default 0.2)")
+    p.add_argument("--pregrasp-distance", type=float, default=None, metavar="IN",
+                   help="the hold test's fingertip back-off before closing, in (default 0.25)")
+    p.add_argument("--friction", type=float, default=None, metavar="MU",
+                   help="the hold test's sliding friction (default 0.6)")
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,
@@ -186,6 +238,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="where to write every candidate's numbers")
     p.add_argument("--table", metavar="FILE", help="recompute the tables of a stored run "
                    "(its JSON file, rewritten with them) instead of searching")
+    p.add_argument("--revalidate", metavar="FILE", help="hold-test the candidates of a stored "
+                   "run again with the hold-test flags given (the same grasps, new verdicts), "
+                   "instead of searching; written to --json")
     return p
 
 
@@ -196,6 +251,23 @@ def tables(cases: list[dict], runs: list[dict]) -> tuple[dict, dict, str]:
     pooled = summarize(runs)
     rows = [_row(n, s) for n, s in per_case.items()] + [_row("**all (pooled)**", pooled)]
     return per_case, pooled, format_table(rows)
+
+
+def touching_table(runs: list[dict]) -> str:
+    """Markdown: the candidates by how many fingertips touch the object in the search's view
+    (``touching``), with how many of them hold and the hand's fingers within the contact
+    tolerance of the object in MuJoCo at the grasp pose (median)."""
+    import numpy as np
+
+    groups: dict[int, list[dict]] = {}
+    for r in runs:
+        for c in r["records"]:
+            groups.setdefault(sum(map(bool, c["touching"])), []).append(c)
+    rows = [[str(n), str(len(cs)), str(sum(c["holds"] for c in cs)),
+             f"{np.median([c['physics'].get('fingers_in_contact_grasp', np.nan) for c in cs]):g}"]
+            for n, cs in sorted(groups.items())]
+    return quality.format_table(rows, ("fingertips touching", "candidates", "holding",
+                                       "fingers in contact in MuJoCo (median)"), text_columns=0)
 
 
 def retable(path: str) -> int:
@@ -209,9 +281,81 @@ def retable(path: str) -> int:
     except (OSError, ValueError, KeyError, TypeError) as e:
         print(f"benchmarks.candidates: error: {path}: not a stored run ({e})", file=sys.stderr)
         return 2
-    doc.update(summary=dict(per_case=per_case, pooled=pooled), table_markdown=table)
+    doc.update(summary=dict(per_case=per_case, pooled=pooled), table_markdown=table,
+               touching_markdown=touching_table(doc["runs"]))
     common.write_json(path, doc)
-    print(table)
+    print(table + "\n\n" + doc["touching_markdown"])
+    return 0
+
+
+def revalidate(path: str, out: str | None, physics: dict, processes: int, argv) -> int:
+    """``--revalidate FILE``: the candidates of a stored run hold-tested again, with the
+    hold-test settings of ``physics`` over those the run used; the records keep their grasps
+    and take the new verdicts, and the run is written to ``out`` with new tables."""
+    import json
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxgrasp.physics import validate_many
+
+    if not out:
+        print("benchmarks.candidates: error: --revalidate needs --json FILE for the result",
+              file=sys.stderr)
+        return 2
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+        settings, cases = doc["settings"], {c["name"]: c for c in doc["cases"]}
+        runs = doc["runs"]
+        records = [(r, c) for r in runs for c in r["records"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"benchmarks.candidates: error: {path}: not a stored run ({e})", file=sys.stderr)
+        return 2
+    settings = {**settings, "physics": {**(settings.get("physics") or {}),
+                                        **{k: v for k, v in physics.items() if k != "model_kp"}}
+                or None}
+    if "model_kp" in physics:
+        settings["model_kp"] = physics["model_kp"]
+    t0 = time.perf_counter()
+    problems = {}
+    for name in {r["case"] for r in runs}:
+        cfg = dataclasses.replace(_config(settings["objective"], cases[name], settings),
+                                  wrist=settings.get("wrist", "fixed"))
+        problems[name] = common.grasp_setup(cfg)[1]
+    jobs = []
+    for r, c in records:
+        problem = problems[r["case"]]
+        q = jnp.asarray(c["joint_angles"], jnp.float32)
+        genome = q if c.get("wrist") is None else {"joints": q, "wrist": jnp.asarray(
+            [*c["wrist"]["position"], *c["wrist"]["rotvec"]], jnp.float32)}
+        q, seen = problem.pose(genome)
+        jobs.append((problem.hand, seen, np.asarray(q)))
+    t = time.perf_counter()
+    results = validate_many(jobs, processes=processes, config=physics_config(settings))
+    per_test = (time.perf_counter() - t) / max(len(results), 1)
+    for (_, c), res in zip(records, results, strict=True):
+        c["holds"] = bool(res.success)
+        c["physics"] = slim_physics(res.to_dict())
+    for r in runs:
+        holds = [c["holds"] for c in r["records"]]
+        r.update(holding=sum(holds), best_holds=any(holds), top_holds=bool(holds and holds[0]),
+                 best_rank=next((i for i, h in enumerate(holds) if h), None),
+                 physics_s=per_test * len(holds))
+    per_case, pooled, table = tables(doc["cases"], runs)
+    doc.update(benchmark="benchmarks.candidates --revalidate", revalidated_from=path,
+               argv=list(sys.argv[1:] if argv is None else argv),
+               revalidated_utc=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+               revalidate_wall_s=time.perf_counter() - t0, machine=common.machine_info(),
+               versions=common.package_versions(), settings=settings,
+               summary=dict(per_case=per_case, pooled=pooled), table_markdown=table,
+               touching_markdown=touching_table(runs))
+    common.write_json(out, doc)
+    changed = ", ".join(f"{k}={v:g}" for k, v in physics.items()) or "the stored settings"
+    print(f"jaxgrasp candidates of {path} hold-tested again ({changed}; search times as "
+          f"stored, hold tests new)\n")
+    print(table + "\n\n" + doc["touching_markdown"])
+    print(f"wrote {out}")
     return 0
 
 
@@ -226,10 +370,13 @@ def main(argv=None) -> int:
         print(f"benchmarks.candidates: error: unknown objective {args.objective!r}; "
               f"objectives: {', '.join(OBJECTIVES)}", file=sys.stderr)
         return 2
-    if args.model_kp is not None and not (math.isfinite(args.model_kp) and args.model_kp > 0):
-        print(f"benchmarks.candidates: error: --model-kp must be a positive number, got "
-              f"{args.model_kp}", file=sys.stderr)
+    try:
+        physics = _physics_overrides(args)
+    except ValueError as e:
+        print(f"benchmarks.candidates: error: {e}", file=sys.stderr)
         return 2
+    if args.revalidate:
+        return revalidate(args.revalidate, args.json, physics, max(1, args.processes), argv)
     weights = {}
     for item in args.weights:
         name, _, value = item.partition("=")
@@ -259,7 +406,8 @@ def main(argv=None) -> int:
                     generations=args.generations, population=args.population,
                     restarts=args.restarts, processes=max(1, args.processes),
                     seeds=args.seeds, sphere_radius=None, max_penetration=None,
-                    weights=weights or None, model_kp=args.model_kp)
+                    weights=weights or None, model_kp=args.model_kp,
+                    physics={k: v for k, v in physics.items() if k != "model_kp"} or None)
     started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     t0 = time.perf_counter()
     info = common.machine_info()
@@ -276,7 +424,8 @@ def main(argv=None) -> int:
             total_wall_s=time.perf_counter() - t0,
             argv=list(sys.argv[1:] if argv is None else argv), machine=info,
             versions=common.package_versions(), settings=settings, cases=cases,
-            summary=dict(per_case=per_case, pooled=pooled), table_markdown=table, runs=runs))
+            summary=dict(per_case=per_case, pooled=pooled), table_markdown=table,
+            touching_markdown=touching_table(runs), runs=runs))
 
     try:
         with _persistent_cache():  # the searches of equal shapes share one compilation
@@ -297,7 +446,7 @@ def main(argv=None) -> int:
           f"{args.wrist}, {args.candidates} candidates (distance {args.candidate_distance:g}), "
           f"population {args.population} x {args.generations} generations, restarts "
           f"{args.restarts}, {args.seeds} seeds x {len(cases)} cases\n")
-    print(tables(cases, runs)[2])
+    print(tables(cases, runs)[2] + "\n\n" + touching_table(runs))
     print(f"\nmachine: {info['cpu_model']} ({info['cpu_count']} CPUs), jax devices "
           f"{', '.join(info['devices'])}; {settings['processes']} hold-test processes; "
           f"total {time.perf_counter() - t0:.0f} s")

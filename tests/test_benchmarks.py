@@ -128,6 +128,34 @@ def test_candidates_smallest_setting(tmp_path):
     assert candidates.main(["--table", str(out)]) == 0
     assert json.loads(out.read_text()) == json.loads(stored)
     assert candidates.main(["--table", str(tmp_path / "none.json")]) == 2
+    # --revalidate: the stored grasps hold-tested again; unchanged settings, the same verdicts
+    again = tmp_path / "again.json"
+    assert candidates.main(["--revalidate", str(out), "--processes", "1",
+                            "--json", str(again)]) == 0
+    redone = json.loads(again.read_text())
+    assert [[c["holds"] for c in r["records"]] for r in redone["runs"]] == [
+        [c["holds"] for c in r["records"]] for r in doc["runs"]]
+    assert redone["summary"]["pooled"]["best_holds"] == pooled["best_holds"]
+    shallow = tmp_path / "shallow.json"
+    assert candidates.main(["--revalidate", str(out), "--squeeze-depth", "0", "--friction",
+                            "0.4", "--processes", "1", "--json", str(shallow)]) == 0
+    redone = json.loads(shallow.read_text())
+    assert redone["settings"]["physics"] == {"squeeze_depth": 0.0, "friction": 0.4}
+    assert redone["settings"]["model_kp"] == 3 and redone["revalidated_from"] == str(out)
+    for old, new in zip(doc["runs"], redone["runs"], strict=True):
+        assert [c["joint_angles"] for c in new["records"]] == [
+            c["joint_angles"] for c in old["records"]]
+        assert new["holding"] == sum(c["holds"] for c in new["records"])
+        for c in new["records"]:
+            assert c["holds"] == c["physics"]["success"] == (not c["physics"]["failed"])
+    assert "fingertips touching" in redone["touching_markdown"]
+    for bad in (["--json", str(tmp_path / "x.json")], ["--squeeze-depth", "-1"],
+                ["--friction", "0"], ["--pregrasp-distance", "nan"]):
+        target = [] if "--json" in bad else ["--json", str(tmp_path / "x.json")]
+        args = ["--revalidate", str(out if "--json" not in bad else tmp_path / "none.json")]
+        assert candidates.main([*args, *bad, *target]) == 2
+    assert candidates.main(["--revalidate", str(out)]) == 2  # no --json
+    assert not (tmp_path / "x.json").exists()
     assert candidates.main(["--candidates", "0", "--json", str(out)]) == 2
     for kp in ("0", "-2", "nan"):
         assert candidates.main(["--model-kp", kp, "--json", str(tmp_path / "bad.json")]) == 2
