@@ -113,8 +113,8 @@ def slim_record(rec: dict) -> dict:
 def slim_physics(phys: dict) -> dict:
     """A hold test's verdict (``ValidationResult.to_dict()``) without the per-direction
     numbers and squeeze targets; ``failed``: the directions that did not pass."""
-    keep = ("success", "max_penetration_mm", "max_penetration_body", "fingers_in_contact",
-            "fingers_in_contact_grasp", "squeeze_displacement", "stable")
+    keep = ("success", "max_penetration_mm", "max_penetration_body", "hand_hand_penetration",
+            "fingers_in_contact", "fingers_in_contact_grasp", "squeeze_displacement", "stable")
     out = {k: phys[k] for k in keep if k in phys}
     if "directions" in phys:
         out["failed"] = [k for k, v in phys["directions"].items() if not v["passed"]]

@@ -169,7 +169,9 @@ def point_segment_distance2(x, a, b, eps: float = 1e-12):
     return point_segment_distance2_c(comps(x), comps(a), comps(b), eps)
 
 
-def segment_distance2_c(p1, q1, p2, q2, eps: float = 1e-12):
+def segment_closest_c(p1, q1, p2, q2, eps: float = 1e-12):
+    """The vector from the second segment's closest point to the first's (components; the
+    clamped closest points of :func:`segment_distance2`)."""
     d1 = tuple(v - u for u, v in zip(p1, q1, strict=True))
     d2 = tuple(v - u for u, v in zip(p2, q2, strict=True))
     r = tuple(u - v for u, v in zip(p1, p2, strict=True))
@@ -195,7 +197,11 @@ def segment_distance2_c(p1, q1, p2, q2, eps: float = 1e-12):
     t_only = jnp.clip(f * inv_e, 0.0, 1.0)   # first segment is a point
     s = jnp.where(a_ok, jnp.where(e_ok, s, s_only), 0.0)
     t = jnp.where(a_ok, jnp.where(e_ok, t, 0.0), jnp.where(e_ok, t_only, 0.0))
-    diff = tuple((p1[i] + d1[i] * s) - (p2[i] + d2[i] * t) for i in range(3))
+    return tuple((p1[i] + d1[i] * s) - (p2[i] + d2[i] * t) for i in range(3))
+
+
+def segment_distance2_c(p1, q1, p2, q2, eps: float = 1e-12):
+    diff = segment_closest_c(p1, q1, p2, q2, eps)
     return dot_c(diff, diff)
 
 

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxgrasp.hands import Hand, fingertip_radii, link_radii
+from jaxgrasp.hands import Hand, face_sides, fingertip_radii, link_radii
 
 __all__ = ["unreachable_pairs", "chain_points", "MARGIN", "BUDGET"]
 
@@ -227,6 +227,25 @@ def _pair_unreachable(hand, a, lengths, body_a, body_b, need) -> bool:
     return _separated(dist, lo, hi, weight, need)
 
 
+def _reach_radii(hand: Hand, a) -> np.ndarray:
+    """``[F, J]`` how far each link's collision capsules reach from its axis segment (in): its
+    capsule radius, or where the self-collision rule checks a link's face sides
+    (:func:`jaxgrasp.hands.face_sides`), the farthest of their surfaces."""
+    lr = np.array(link_radii(hand), np.float64)
+    if hand.link_sides is None:
+        return lr
+    sides = np.asarray(hand.link_sides, np.float64)
+    radii = np.asarray(hand.link_side_radius, np.float64)
+    used = face_sides(sides, radii, lr)
+    ends = np.concatenate([a["off"][:, 1:], a["tip"][:, None]], axis=1)     # [F, J, 3]
+    for f, j, k in zip(*np.nonzero(used), strict=True):
+        d = ends[f, j]
+        for p in sides[f, j, k]:  # the side's ends from the link's segment 0 -> d
+            t = np.clip(p @ d / max(d @ d, 1e-24), 0.0, 1.0)
+            lr[f, j] = max(lr[f, j], np.linalg.norm(p - t * d) + radii[f, j, k])
+    return lr
+
+
 def unreachable_pairs(hand: Hand, seg, tip_seg, tip_tip) -> tuple[tuple[str, int, int], ...]:
     """The pairs of :func:`jaxgrasp.rules.collision_pairs`' lists that no genome in
     ``[lower, upper]`` brings within their radii sum plus :data:`MARGIN` (module docstring).
@@ -244,8 +263,7 @@ def unreachable_pairs(hand: Hand, seg, tip_seg, tip_tip) -> tuple[tuple[str, int
     j_count = hand.lower.shape[1]
     lengths = np.linalg.norm(np.concatenate([a["off"][:, 1:], a["tip"][:, None]], axis=1),
                              axis=-1)
-    lr, rt = np.asarray(link_radii(hand), np.float64), np.asarray(fingertip_radii(hand),
-                                                                  np.float64)
+    lr, rt = _reach_radii(hand, a), np.asarray(fingertip_radii(hand), np.float64)
     out = []
     for u, v in seg:
         (fu, ju), (fv, jv) = divmod(u, j_count), divmod(v, j_count)

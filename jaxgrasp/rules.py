@@ -23,9 +23,10 @@ from jaxgrasp.geometry import (
     dot_c,
     point_segment_distance2_c,
     safe_normalize,
+    segment_closest_c,
     segment_distance2_c,
 )
-from jaxgrasp.hands import Hand
+from jaxgrasp.hands import Hand, face_sides
 from jaxgrasp.terms import kin_parts, sphere_query
 from jaxgrasp.tracing import static_value
 
@@ -235,7 +236,9 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     (``info.excluded_links``) are skipped, and so are the pairs no in-range genome brings
     together (``info.unreachable_pairs``, computed when a model is loaded) and the pairs of a
     fingertip inside its own distal capsule that the capsule's pairs imply
-    (:func:`covered_tips`: every fingertip of the Shadow and Allegro models).  Zero-length links
+    (:func:`covered_tips`: every fingertip of the Shadow and Allegro models).  A box link
+    (two face sides, ``hand.link_sides``) is checked as the rounded slab of its face capsules
+    instead of its axis capsule (:func:`_link_collision_faces`).  Zero-length links
     are merged into the next link (see :func:`collision_pairs`); for the Salisbury hand this
     leaves 12 link pairs, 12 tip-link pairs and 3 tip pairs.
     """
@@ -247,14 +250,22 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
                                             frozenset(hand.info.unreachable_pairs),
                                             covered_tips(hand))
     t = _tips(ctx)
+    faces = _face_sides(hand)
+    ok = jnp.asarray(True)
+    if faces is not None:  # pairs with a box link: checked as its slab (its face sides)
+        boxed = lambda u: len(faces[divmod(u, j)]) == 2  # noqa: E731
+        ok = _link_collision_faces(ctx, starts, ends, j,
+                                   [(u, v) for u, v in seg if boxed(u) or boxed(v)], faces)
+        seg = [(u, v) for u, v in seg if not (boxed(u) or boxed(v))]
+        if not (seg or tip_seg or tip_tip):
+            return ok
     if len(seg) + len(tip_seg) + len(tip_tip) > _UNROLLED_PAIRS:
-        return _link_collision_gathered(hand, starts, ends, t, j, seg, tip_seg, tip_tip)
+        return ok & _link_collision_gathered(hand, starts, ends, t, j, seg, tip_seg, tip_tip)
     shared = jnp.ndim(hand.link_radius) == 0 and jnp.ndim(hand.fingertip_radius) == 0
     rl, rt = hand.link_radius, hand.fingertip_radius
     # one elementwise evaluation per checked pair (slices of the [F] components): no
     # gathers, and none of the pairs that a broadcast [F, F] block would add
     at = lambda v, i: tuple(x[..., i] for x in v)
-    ok = jnp.asarray(True)
     for u, v in seg:
         (fu, ju), (fv, jv) = divmod(u, j), divmod(v, j)
         d2 = segment_distance2_c(at(starts[ju], fu), at(ends[ju], fu),
@@ -323,6 +334,91 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
         diff = tuple(x - y for x, y in zip(take(tip, fa), take(tip, fb)))
         need = np.array([rt[a] + rt[b] for a, b in tip_tip])
         ok = ok & jnp.all(dot_c(diff, diff) >= need * need)
+    return ok
+
+
+def _face_sides(hand: Hand):
+    """``[F, J]`` object array of the side slots that :func:`rule_link_collision` checks for
+    each link (:func:`jaxgrasp.hands.face_sides`), or ``None`` when the hand has no such sides
+    known at trace time."""
+    if hand.link_sides is None:
+        return None
+    sides, radii = static_value(hand.link_sides), static_value(hand.link_side_radius)
+    rl = static_value(hand.link_radius)
+    if sides is None or radii is None or rl is None:
+        return None
+    used = face_sides(sides, radii, rl)
+    if not used.any():
+        return None
+    out = np.empty(hand.lower.shape, object)
+    for f, jj in np.ndindex(out.shape):
+        out[f, jj] = tuple(int(k) for k in np.nonzero(used[f, jj])[0])
+    return out
+
+
+def _link_collision_faces(ctx, starts, ends, j, seg, faces):
+    """The link pairs ``seg`` of :func:`rule_link_collision` with a box link (two face sides,
+    :func:`_face_sides`) checked as the convex hull of its face capsules: the segment
+    midway between them swept by the segment ``[-w, w]`` joining them and a ball of their
+    radius (a rounded slab that holds the box but for its long edges).  Two such bodies are
+    apart when their axis segments' closest points are farther apart than the sum of their
+    extents along that direction, ``r + |w . d|`` each (the plane normal to the closest
+    direction separates the axes; sound, and exact for side-by-side links).  A link whose
+    axis capsule is the thicker (a distal link holding its fingertip: covered_tips) keeps
+    it too; every other link is its axis capsule (``w = 0``)."""
+    hand = ctx.hand
+    f_count = hand.num_fingers
+    rl = np.broadcast_to(np.asarray(static_value(hand.link_radius)), hand.lower.shape)
+    radii = static_value(hand.link_side_radius)
+    zero = jnp.zeros(())
+    # the pieces: the [J F] axis capsules first, then each box link's slab
+    a_parts, b_parts = [_flat(starts, f_count)], [_flat(ends, f_count)]
+    w_parts = [tuple(jnp.zeros_like(x) for x in a_parts[0])]
+    pieces, offset = {}, j * f_count
+    for jj in range(j):
+        fingers = [f for f in range(f_count) if len(faces[f, jj]) == 2]
+        if not fingers:
+            continue
+        sides = _side_capsules(ctx, jj)
+        with_sides = np.nonzero(np.any(static_value(hand.link_sides)[:, jj],
+                                       axis=(1, 2, 3)))[0].tolist()
+        s_count = hand.link_sides.shape[2]
+        cols = [(with_sides.index(f) * s_count + faces[f, jj][0],
+                 with_sides.index(f) * s_count + faces[f, jj][1]) for f in fingers]
+        i0, i1 = (jnp.asarray(c) for c in zip(*cols))
+        pick = lambda v, i: tuple(jnp.take(x, i, axis=-1) for x in v)  # noqa: E731
+        a0, a1, b0, b1 = pick(sides[0], i0), pick(sides[0], i1), pick(sides[1], i0), pick(
+            sides[1], i1)
+        a_parts.append(tuple(0.5 * (x + y) for x, y in zip(a0, a1)))
+        b_parts.append(tuple(0.5 * (x + y) for x, y in zip(b0, b1)))
+        w_parts.append(tuple(0.5 * (x - y) for x, y in zip(a0, a1)))
+        for i, f in enumerate(fingers):
+            r = float(min(radii[f, jj, k] for k in faces[f, jj]))
+            pieces[(f, jj)] = [(offset + i, r)]
+        offset += len(fingers)
+    shape = np.broadcast_shapes(*(np.shape(x)[:-1] for part in a_parts + b_parts
+                                  for x in part))
+    cat = lambda parts: tuple(jnp.concatenate(  # noqa: E731
+        [jnp.broadcast_to(p[c] + zero, shape + np.shape(p[c])[-1:]) for p in parts], axis=-1)
+        for c in range(3))
+    a_all, b_all, w_all = cat(a_parts), cat(b_parts), cat(w_parts)
+
+    def of(u):
+        f, jj = divmod(u, j)
+        axis = [(jj * f_count + f, float(rl[f, jj]))]
+        slab = pieces.get((f, jj))
+        return axis if slab is None else slab + (axis if rl[f, jj] > slab[0][1] else [])
+
+    pairs = [(x, y, rx + ry) for u, v in seg for x, rx in of(u) for y, ry in of(v)]
+    if not pairs:
+        return jnp.asarray(True)
+    at = lambda v, i: tuple(x[..., i] for x in v)  # noqa: E731
+    ok = jnp.asarray(True)
+    for x, y, need in pairs:  # one elementwise evaluation per pair (as rule_link_collision)
+        diff = segment_closest_c(at(a_all, x), at(b_all, x), at(a_all, y), at(b_all, y))
+        d = jnp.sqrt(dot_c(diff, diff))
+        spread = jnp.abs(dot_c(at(w_all, x), diff)) + jnp.abs(dot_c(at(w_all, y), diff))
+        ok = ok & (d >= need + spread / jnp.maximum(d, 1e-12))
     return ok
 
 

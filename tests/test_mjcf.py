@@ -583,6 +583,34 @@ def test_link_penetration_sees_a_box_links_side_face():
         assert bool(rules.rule_link_penetration(no_sides))
 
 
+def test_link_collision_sees_box_links_side_by_side():
+    """The Allegro's first and middle fingers' distal link boxes overlap side by side (MuJoCo:
+    more than 4 mm deep) where their axis capsules (radius = the boxes' smaller half-extent)
+    stay apart: the self-collision rule, checking each box link as the hull of its two face
+    capsules, rejects the grasp; the axis capsules alone accept it."""
+    from jaxgrasp import fitness as fit
+    from jaxgrasp import rules
+
+    hand, model = load("allegro")
+    q = np.array([[-0.155, 0.096, 1.307, 0.115], [0.4, 0.114, 1.321, 1.433],
+                  [0.377, -0.017, -0.167, 0.46], [0.845, 0.891, 0.381, 1.704]])
+    data = mujoco.MjData(model)
+    data.qpos[:] = mjcf.qpos_of(model, hand, q)
+    mujoco.mj_kinematics(model, data)
+    boxes = {(f, j): g for f, j, g in _box_links(hand, model)}
+    depth = -mujoco.mj_geomDistance(model, data, boxes[(0, 3)], boxes[(1, 3)], 0.02, None)
+    assert depth > 0.004
+    far = jaxgrasp.Box(size=(0.1, 0.1, 0.1), position=(0.0, 0.0, -20.0))  # no object near
+    params = default_params(hand)
+    g = jnp.asarray(q, jnp.float32)
+    assert not bool(rules.rule_link_collision(fit.make_context(hand, g, far, params)))
+    axes_only = hand._replace(link_sides=None)
+    assert bool(rules.rule_link_collision(fit.make_context(axes_only, g, far, params)))
+    # the open hand: no box overlaps, and the rule agrees
+    q0 = jnp.asarray(np.clip(np.zeros(hand.lower.shape), hand.lower, hand.upper), jnp.float32)
+    assert bool(rules.rule_link_collision(fit.make_context(hand, q0, far, params)))
+
+
 def _quat_of(rot):
     quat = np.zeros(4)
     mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).ravel())
@@ -725,10 +753,10 @@ def test_unreachable_pairs_shadow_count():
                                                      frozenset(hand.info.unreachable_pairs),
                                                      rules.covered_tips(hand))]
     assert before == [109, 64, 10]  # 183 pairs
-    assert after[0] == 87  # 22 link pairs never meet
+    assert after[0] == 89  # 20 link pairs never meet
     # every fingertip sphere lies in its distal capsule: the link pairs imply the tip pairs
     assert rules.covered_tips(hand) == (0, 1, 2, 3, 4)
-    assert covered == [87, 0, 0]
+    assert covered == [89, 0, 0]
     sal = salisbury_hand()
     assert sal.info.unreachable_pairs == ()
     assert [len(p) for p in rules.collision_pairs(3, 3, rules.static_link_lengths(sal))] == [
