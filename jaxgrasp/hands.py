@@ -80,6 +80,7 @@ __all__ = [
     "salisbury_hand",
     "fingertip_radii",
     "link_radii",
+    "face_sides",
     "HANDS",
     "get_hand",
     "joint_mapping",
