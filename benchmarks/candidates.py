@@ -96,11 +96,16 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
                              config=physics, archive=archive)
     phys = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
-    return dict(case=case["name"], seed=seed, candidates=len(found), holding=sum(holds),
-                best_holds=any(holds), top_holds=bool(holds and holds[0]),
-                best_rank=next((i for i, h in enumerate(holds) if h), None),
+    return dict(case=case["name"], seed=seed, candidates=len(found), **verdicts(holds),
                 search_s=max(wall - ct.total, 0.0), compile_s=ct.total, physics_s=phys,
                 records=[slim_record(candidate_record(problem, c)) for c in found])
+
+
+def verdicts(holds: list[bool]) -> dict:
+    """A search's numbers of its candidates' verdicts (best first): ``holding``,
+    ``best_holds`` (some candidate holds), ``top_holds`` and ``best_rank``."""
+    return dict(holding=sum(holds), best_holds=any(holds), top_holds=bool(holds and holds[0]),
+                best_rank=next((i for i, h in enumerate(holds) if h), None))
 
 
 def slim_record(rec: dict) -> dict:
@@ -121,11 +126,10 @@ def slim_physics(phys: dict) -> dict:
     return out
 
 
-#: Hold-test settings the benchmark can change: ``ValidationConfig`` field -> (flag, unit).
-PHYSICS_FLAGS = {"model_kp": ("--model-kp", "N m/rad"),
-                 "squeeze_depth": ("--squeeze-depth", "in"),
-                 "pregrasp_distance": ("--pregrasp-distance", "in"),
-                 "friction": ("--friction", "")}
+#: Hold-test settings the benchmark can change: ``ValidationConfig`` field -> flag.
+PHYSICS_FLAGS = {"model_kp": "--model-kp", "squeeze_depth": "--squeeze-depth",
+                 "pregrasp_distance": "--pregrasp-distance", "friction": "--friction"}
+_MAY_BE_ZERO = ("squeeze_depth", "pregrasp_distance")
 
 
 def physics_config(settings: dict):
@@ -146,13 +150,13 @@ def physics_config(settings: dict):
 def _physics_overrides(args) -> dict:
     """The hold-test flags given (``PHYSICS_FLAGS``); ValueError on a value out of range."""
     over = {}
-    for field, (flag, _) in PHYSICS_FLAGS.items():
+    for field, flag in PHYSICS_FLAGS.items():
         value = getattr(args, field)
         if value is None:
             continue
-        least_ok = 0.0 if field in ("squeeze_depth", "pregrasp_distance") else None
-        if not math.isfinite(value) or (value < 0 if least_ok is not None else value <= 0):
-            kind = "a number >= 0" if least_ok is not None else "a positive number"
+        zero_ok = field in _MAY_BE_ZERO
+        if not math.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
+            kind = "a number >= 0" if zero_ok else "a positive number"
             raise ValueError(f"{flag} must be {kind}, got {value}")
         over[field] = value
     return over
@@ -339,9 +343,7 @@ def revalidate(path: str, out: str | None, physics: dict, processes: int, argv) 
         c["physics"] = slim_physics(res.to_dict())
     for r in runs:
         holds = [c["holds"] for c in r["records"]]
-        r.update(holding=sum(holds), best_holds=any(holds), top_holds=bool(holds and holds[0]),
-                 best_rank=next((i for i, h in enumerate(holds) if h), None),
-                 physics_s=per_test * len(holds))
+        r.update(**verdicts(holds), physics_s=per_test * len(holds))
     per_case, pooled, table = tables(doc["cases"], runs)
     doc.update(benchmark="benchmarks.candidates --revalidate", revalidated_from=path,
                argv=list(sys.argv[1:] if argv is None else argv),
