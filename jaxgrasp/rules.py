@@ -265,16 +265,15 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     rl, rt = hand.link_radius, hand.fingertip_radius
     # one elementwise evaluation per checked pair (slices of the [F] components): no
     # gathers, and none of the pairs that a broadcast [F, F] block would add
-    at = lambda v, i: tuple(x[..., i] for x in v)
     for u, v in seg:
         (fu, ju), (fv, jv) = divmod(u, j), divmod(v, j)
-        d2 = segment_distance2_c(at(starts[ju], fu), at(ends[ju], fu),
-                                 at(starts[jv], fv), at(ends[jv], fv))
+        d2 = segment_distance2_c(_at(starts[ju], fu), _at(ends[ju], fu),
+                                 _at(starts[jv], fv), _at(ends[jv], fv))
         need = 2.0 * rl if shared else _link_radius(hand, fu, ju) + _link_radius(hand, fv, jv)
         ok = ok & (d2 >= jnp.square(need))
     for fu, v in tip_seg:
         fv, jv = divmod(v, j)
-        d2 = point_segment_distance2_c(at(t, fu), at(starts[jv], fv), at(ends[jv], fv))
+        d2 = point_segment_distance2_c(_at(t, fu), _at(starts[jv], fv), _at(ends[jv], fv))
         need = rt + rl if shared else _tip_radius(hand, fu) + _link_radius(hand, fv, jv)
         ok = ok & (d2 >= jnp.square(need))
     for a, b in tip_tip:
@@ -335,6 +334,11 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
         need = np.array([rt[a] + rt[b] for a, b in tip_tip])
         ok = ok & jnp.all(dot_c(diff, diff) >= need * need)
     return ok
+
+
+def _at(v, i):
+    """Entry ``i`` of the last axis of each of the components ``v``."""
+    return tuple(x[..., i] for x in v)
 
 
 def _face_sides(hand: Hand):
@@ -412,12 +416,11 @@ def _link_collision_faces(ctx, starts, ends, j, seg, faces):
     pairs = [(x, y, rx + ry) for u, v in seg for x, rx in of(u) for y, ry in of(v)]
     if not pairs:
         return jnp.asarray(True)
-    at = lambda v, i: tuple(x[..., i] for x in v)  # noqa: E731
     ok = jnp.asarray(True)
     for x, y, need in pairs:  # one elementwise evaluation per pair (as rule_link_collision)
-        diff = segment_closest_c(at(a_all, x), at(b_all, x), at(a_all, y), at(b_all, y))
+        diff = segment_closest_c(_at(a_all, x), _at(b_all, x), _at(a_all, y), _at(b_all, y))
         d = jnp.sqrt(dot_c(diff, diff))
-        spread = jnp.abs(dot_c(at(w_all, x), diff)) + jnp.abs(dot_c(at(w_all, y), diff))
+        spread = jnp.abs(dot_c(_at(w_all, x), diff)) + jnp.abs(dot_c(_at(w_all, y), diff))
         ok = ok & (d >= need + spread / jnp.maximum(d, 1e-12))
     return ok
 
