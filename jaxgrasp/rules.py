@@ -292,10 +292,8 @@ _UNROLLED_PAIRS = 64
 
 def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip):
     """:func:`rule_link_collision` for many pairs: every pair's operands gathered into
-    ``[P]`` arrays, one vectorised distance per kind of pair.  The gathers are products with
-    0/1 matrices of the static indices (exact, and on a CPU faster than an XLA gather); a
-    non-finite coordinate then spreads to every pair, which fails the rule as that pair alone
-    would."""
+    ``[P]`` arrays by static slices (:func:`_take`, the pairs in :func:`_diagonal_order`),
+    one vectorised distance per kind of pair."""
     rl = np.broadcast_to(np.asarray(static_value(hand.link_radius)
                                     if static_value(hand.link_radius) is not None
                                     else hand.link_radius), hand.lower.shape)
@@ -309,29 +307,22 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
     col = lambda u: (u % j) * f_count + u // j
 
-    def take(v, idx):  # v[..., idx] per component
-        pick = np.zeros((v[0].shape[-1], len(idx)), np.float32)
-        pick[idx, np.arange(len(idx))] = 1.0
-        return tuple(jnp.matmul(x, jnp.asarray(pick, x.dtype),
-                                precision=jax.lax.Precision.HIGHEST) for x in v)
-
+    take = _take
     ok = jnp.asarray(True)
     if seg:
-        a = np.array([col(u) for u, _ in seg])
-        b = np.array([col(v) for _, v in seg])
+        a, b, need = (np.array(c) for c in zip(*_diagonal_order(
+            [(col(u), col(v), rl[u // j, u % j] + rl[v // j, v % j]) for u, v in seg])))
         d2 = segment_distance2_c(take(s_all, a), take(e_all, a), take(s_all, b), take(e_all, b))
-        need = np.array([rl[u // j, u % j] + rl[v // j, v % j] for u, v in seg])
         ok = ok & jnp.all(d2 >= need * need)
     if tip_seg:
-        fa = np.array([fu for fu, _ in tip_seg])
-        b = np.array([col(v) for _, v in tip_seg])
+        fa, b, need = (np.array(c) for c in zip(*_diagonal_order(
+            [(fu, col(v), rt[fu] + rl[v // j, v % j]) for fu, v in tip_seg], symmetric=False)))
         d2 = point_segment_distance2_c(take(tip, fa), take(s_all, b), take(e_all, b))
-        need = np.array([rt[fu] + rl[v // j, v % j] for fu, v in tip_seg])
         ok = ok & jnp.all(d2 >= need * need)
     if tip_tip:
-        fa, fb = np.array([a for a, _ in tip_tip]), np.array([b for _, b in tip_tip])
+        fa, fb, need = (np.array(c) for c in zip(*_diagonal_order(
+            [(a, b, rt[a] + rt[b]) for a, b in tip_tip])))
         diff = tuple(x - y for x, y in zip(take(tip, fa), take(tip, fb)))
-        need = np.array([rt[a] + rt[b] for a, b in tip_tip])
         ok = ok & jnp.all(dot_c(diff, diff) >= need * need)
     return ok
 
@@ -389,10 +380,8 @@ def _link_collision_faces(ctx, starts, ends, j, seg, faces):
         s_count = hand.link_sides.shape[2]
         cols = [(with_sides.index(f) * s_count + faces[f, jj][0],
                  with_sides.index(f) * s_count + faces[f, jj][1]) for f in fingers]
-        i0, i1 = (jnp.asarray(c) for c in zip(*cols))
-        pick = lambda v, i: tuple(jnp.take(x, i, axis=-1) for x in v)  # noqa: E731
-        a0, a1, b0, b1 = pick(sides[0], i0), pick(sides[0], i1), pick(sides[1], i0), pick(
-            sides[1], i1)
+        i0, i1 = (np.array(c) for c in zip(*cols))
+        a0, a1, b0, b1 = (_take(sides[e], i) for e in (0, 1) for i in (i0, i1))
         a_parts.append(tuple(0.5 * (x + y) for x, y in zip(a0, a1)))
         b_parts.append(tuple(0.5 * (x + y) for x, y in zip(b0, b1)))
         w_parts.append(tuple(0.5 * (x - y) for x, y in zip(a0, a1)))
@@ -416,13 +405,29 @@ def _link_collision_faces(ctx, starts, ends, j, seg, faces):
     pairs = [(x, y, rx + ry) for u, v in seg for x, rx in of(u) for y, ry in of(v)]
     if not pairs:
         return jnp.asarray(True)
-    ok = jnp.asarray(True)
-    for x, y, need in pairs:  # one elementwise evaluation per pair (as rule_link_collision)
-        diff = segment_closest_c(_at(a_all, x), _at(b_all, x), _at(a_all, y), _at(b_all, y))
-        d = jnp.sqrt(dot_c(diff, diff))
-        spread = jnp.abs(dot_c(_at(w_all, x), diff)) + jnp.abs(dot_c(_at(w_all, y), diff))
-        ok = ok & (d >= need + spread / jnp.maximum(d, 1e-12))
-    return ok
+    # the pairs gathered into [P] arrays by static slices, one vectorised distance for all
+    xs, ys, need = (np.array(c) for c in zip(*_diagonal_order(pairs)))
+    take = _take
+    diff = segment_closest_c(take(a_all, xs), take(b_all, xs), take(a_all, ys), take(b_all, ys))
+    d = jnp.sqrt(dot_c(diff, diff))
+    spread = jnp.abs(dot_c(take(w_all, xs), diff)) + jnp.abs(dot_c(take(w_all, ys), diff))
+    return jnp.all(d >= need.astype(np.float32) + spread / jnp.maximum(d, 1e-12))
+
+
+def _diagonal_order(pairs, symmetric=True):
+    """The pairs ``(x, y, ...)`` ordered by ``(y - x, x)`` (``x <= y`` first when
+    ``symmetric``), so that runs of consecutive ``x`` meet runs of consecutive ``y`` and
+    :func:`_take` gathers each side with few slices."""
+    if symmetric:
+        pairs = [(min(x, y), max(x, y), *rest) for x, y, *rest in pairs]
+    return sorted(pairs, key=lambda p: (p[1] - p[0], p[0]))
+
+
+def _take(v, idx):
+    """``v[..., idx]`` per component for static indices ``idx``: a concatenation of static
+    slices (:func:`_runs`), which XLA fuses into the computation that reads it (a gather or
+    a 0/1 matrix product is a separate pass over the batch)."""
+    return tuple(jnp.concatenate([x[..., a:b] for a, b in _runs(idx)], axis=-1) for x in v)
 
 
 def _runs(idx) -> list[tuple[int, int]]:
