@@ -101,15 +101,9 @@ def test_a_rerun_skips_finished_objects(objects, local_run, tmp_path, capsys):
     assert _files(out) == _files(local_run)
 
 
-def test_ray_gives_the_same_files(objects, local_run, tmp_path):
-    pytest.importorskip("ray")
-    out = tmp_path / "ray"
-    assert dataset.main(["--objects", str(objects), "--out", str(out), "--ray",
-                         "--ray-cpus", "2", *TINY]) == 0
-    assert _files(out) == _files(local_run)
-
-
-def test_ray_survives_a_killed_worker(objects, local_run, tmp_path):
+def test_ray_gives_the_same_files_when_a_worker_is_killed(objects, local_run, tmp_path):
+    """A local Ray cluster writes the one-machine run's files, also when one of its workers
+    is killed mid-task (the task runs again elsewhere)."""
     pytest.importorskip("ray")
     out, log = tmp_path / "ray", tmp_path / "log"
     env = dict(os.environ, JAXGRASP_DATASET_TASK_LOG=str(log),
