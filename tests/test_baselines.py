@@ -128,6 +128,7 @@ def test_deap_baseline_runs(setup):
     assert evaluations == 20 * 3 + 3 * 36 and init_s > 0
 
 
+@pytest.mark.slow  # every baseline compiled and run: a minute on 2 cores
 def test_throughput_tiny_writes_json(tmp_path):
     path = tmp_path / "t.json"
     throughput.main(["--quick", "--tiny", "--no-evosax", "--json", str(path)])

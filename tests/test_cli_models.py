@@ -85,6 +85,7 @@ def test_object_kinds_run(args, kind, tmp_path):
     assert r["object"]["position"][2] > 0
 
 
+@pytest.mark.slow  # the default suite runs a mesh from the CLI with the Allegro hand below
 @pytest.mark.skipif(not os.path.exists(RANDOM_OBJ), reason="needs ../shared/objects")
 def test_a_mesh_runs(tmp_path):
     r = _run(["--object", "mesh", "--mesh", RANDOM_OBJ], tmp_path)
@@ -155,6 +156,8 @@ def test_a_model_hand_grasps_validates_and_pictures_another_object(args, tmp_pat
     assert cli.main([*args, *flags, "--validate", "--out", str(out)]) == 0
     r = json.loads((out / "result.json").read_text())
     assert r["object"]["type"] == args[3] and r["object"]["unit"] == "inch"
+    if args[3] == "mesh":
+        assert r["object"]["file"] == os.path.abspath(args[5])
     assert np.isfinite(r["fitness"])
     _model_hand_record(r)
     v = r["validation"]

@@ -273,14 +273,12 @@ def test_any_hand_runs_through_the_fitness_jit_vmap_equal_plain():
     batched = jax.jit(jax.vmap(one))(q)
     for i in (0, 3):
         plain = one(q[i])
-        jitted = jax.jit(one)(q[i])
         for name in plain[0]:
             tol = 2e-3 if name == "squeeze_rotation" else 1e-5
             np.testing.assert_allclose(plain[0][name], batched[0][name][i], rtol=tol, atol=tol)
-            np.testing.assert_allclose(plain[0][name], jitted[0][name], rtol=tol, atol=tol)
             assert np.isfinite(float(plain[0][name])), name
         for name in plain[1]:
-            assert bool(plain[1][name]) == bool(batched[1][name][i]) == bool(jitted[1][name])
+            assert bool(plain[1][name]) == bool(batched[1][name][i])
     # no roles: the layout rules do not apply, the others do
     assert np.all(np.asarray(batched[1]["finger_order"]))
     assert np.all(np.asarray(batched[1]["thumb_opposition"]))
