@@ -81,6 +81,7 @@ __all__ = [
     "fingertip_radii",
     "link_radii",
     "face_sides",
+    "box_section",
     "HANDS",
     "get_hand",
     "joint_mapping",
@@ -256,6 +257,42 @@ def face_sides(link_sides, link_side_radius, link_radius) -> np.ndarray:
     sides, radii = np.asarray(link_sides), np.asarray(link_side_radius)
     rl = np.broadcast_to(np.asarray(link_radius), sides.shape[:2])
     return np.any(sides != 0, axis=(3, 4)) & (radii >= 0.5 * rl[..., None])
+
+
+def box_section(link_sides, link_side_radius, used) -> tuple[np.ndarray, ...] | None:
+    """The box that one link's side capsules stand for (:func:`jaxgrasp.mjcf` makes them from
+    a box geom), or ``None`` when they are no box's: ``(a, b, u, v)`` in the link frame
+    (NumPy), the box's centre segment ``a -> b`` and the half-axes ``u``, ``v`` of its
+    cross-section, so that its long edges run from ``a ± u ± v`` to ``b ± u ± v``.
+
+    Args:
+        link_sides: ``[S, 2, 3]`` the link's side capsule axes; link_side_radius: ``[S]``;
+        used: ``[S]`` bool, its face sides (:func:`face_sides`).
+
+    The box is read from the four thin sides (the edge capsules, radius ``rho``, inset by
+    ``rho`` on both faces): their axes are the box's edges moved ``rho`` inwards along both
+    half-axes.
+    """
+    sides, radii = np.asarray(link_sides, np.float64), np.asarray(link_side_radius, np.float64)
+    thin = [k for k in range(len(sides)) if np.any(sides[k]) and not used[k]]
+    if len(thin) != 4 or np.ptp(radii[thin]) > 1e-9 * max(radii[thin].max(), 1e-12):
+        return None
+    rho = float(radii[thin[0]])
+    a, b = sides[thin, 0].mean(0), sides[thin, 1].mean(0)
+    o = sides[thin, 0] - a
+    scale = max(np.abs(o).max(), rho, 1e-12)
+    if not np.allclose(sides[thin, 1] - sides[thin, 0], b - a, atol=1e-6 * scale):
+        return None  # not four parallel edges of one length
+    k = next((i for i in range(1, 4) if np.linalg.norm(o[i] + o[0]) > 1e-6 * scale), None)
+    if k is None:
+        return None
+    u, v = 0.5 * (o[0] + o[k]), 0.5 * (o[0] - o[k])
+    corners = [s1 * u + s2 * v for s1 in (1, -1) for s2 in (1, -1)]
+    if (min(np.linalg.norm(u), np.linalg.norm(v)) <= 1e-9 * scale
+            or abs(u @ v) > 1e-6 * scale * scale
+            or not all(min(np.linalg.norm(x - c) for c in corners) <= 1e-6 * scale for x in o)):
+        return None  # not the corners of a rectangle
+    return (a, b, u * (1.0 + rho / np.linalg.norm(u)), v * (1.0 + rho / np.linalg.norm(v)))
 
 
 def rot_z(angle: float) -> np.ndarray:

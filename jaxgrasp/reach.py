@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxgrasp.hands import Hand, face_sides, fingertip_radii, link_radii
+from jaxgrasp.hands import Hand, box_section, face_sides, fingertip_radii, link_radii
 
 __all__ = ["unreachable_pairs", "chain_points", "MARGIN", "BUDGET"]
 
@@ -230,7 +230,8 @@ def _pair_unreachable(hand, a, lengths, body_a, body_b, need) -> bool:
 def _reach_radii(hand: Hand, a) -> np.ndarray:
     """``[F, J]`` how far each link's collision capsules reach from its axis segment (in): its
     capsule radius, or where the self-collision rule checks a link's face sides
-    (:func:`jaxgrasp.hands.face_sides`), the farthest of their surfaces."""
+    (:func:`jaxgrasp.hands.face_sides`), the farthest of their surfaces and of the box's
+    corners (:func:`jaxgrasp.hands.box_section`)."""
     lr = np.array(link_radii(hand), np.float64)
     if hand.link_sides is None:
         return lr
@@ -238,11 +239,20 @@ def _reach_radii(hand: Hand, a) -> np.ndarray:
     radii = np.asarray(hand.link_side_radius, np.float64)
     used = face_sides(sides, radii, lr)
     ends = np.concatenate([a["off"][:, 1:], a["tip"][:, None]], axis=1)     # [F, J, 3]
+
+    def reach(p, d):  # how far point p is from the link's segment 0 -> d
+        t = np.clip(p @ d / max(d @ d, 1e-24), 0.0, 1.0)
+        return np.linalg.norm(p - t * d)
+
     for f, j, k in zip(*np.nonzero(used), strict=True):
-        d = ends[f, j]
-        for p in sides[f, j, k]:  # the side's ends from the link's segment 0 -> d
-            t = np.clip(p @ d / max(d @ d, 1e-24), 0.0, 1.0)
-            lr[f, j] = max(lr[f, j], np.linalg.norm(p - t * d) + radii[f, j, k])
+        for p in sides[f, j, k]:  # the side's ends
+            lr[f, j] = max(lr[f, j], reach(p, ends[f, j]) + radii[f, j, k])
+    for f, j in zip(*np.nonzero(used.sum(-1) == 2), strict=True):
+        box = box_section(sides[f, j], radii[f, j], used[f, j])
+        if box is not None:  # the box's corners
+            c, e, u, v = box
+            lr[f, j] = max([lr[f, j]] + [reach(p + s1 * u + s2 * v, ends[f, j]) for p in (c, e)
+                                         for s1 in (1, -1) for s2 in (1, -1)])
     return lr
 
 

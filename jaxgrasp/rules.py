@@ -26,7 +26,7 @@ from jaxgrasp.geometry import (
     segment_closest_c,
     segment_distance2_c,
 )
-from jaxgrasp.hands import Hand, face_sides
+from jaxgrasp.hands import Hand, box_section, face_sides
 from jaxgrasp.terms import kin_parts, sphere_query
 from jaxgrasp.tracing import static_value
 
@@ -237,8 +237,8 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     together (``info.unreachable_pairs``, computed when a model is loaded) and the pairs of a
     fingertip inside its own distal capsule that the capsule's pairs imply
     (:func:`covered_tips`: every fingertip of the Shadow and Allegro models).  A box link
-    (two face sides, ``hand.link_sides``) is checked as the rounded slab of its face capsules
-    instead of its axis capsule (:func:`_link_collision_faces`).  Zero-length links
+    (two face sides, ``hand.link_sides``) is checked as its box instead of its axis capsule
+    (:func:`_link_collision_faces`).  Zero-length links
     are merged into the next link (see :func:`collision_pairs`); for the Salisbury hand this
     leaves 12 link pairs, 12 tip-link pairs and 3 tip pairs.
     """
@@ -252,7 +252,7 @@ def rule_link_collision(ctx: GraspContext) -> jax.Array:
     t = _tips(ctx)
     faces = _face_sides(hand)
     ok = jnp.asarray(True)
-    if faces is not None:  # pairs with a box link: checked as its slab (its face sides)
+    if faces is not None:  # pairs with a box link: checked as its box (its side capsules)
         boxed = lambda u: len(faces[divmod(u, j)]) == 2  # noqa: E731
         ok = _link_collision_faces(ctx, starts, ends, j,
                                    [(u, v) for u, v in seg if boxed(u) or boxed(v)], faces)
@@ -353,54 +353,71 @@ def _face_sides(hand: Hand):
 
 def _link_collision_faces(ctx, starts, ends, j, seg, faces):
     """The link pairs ``seg`` of :func:`rule_link_collision` with a box link (two face sides,
-    :func:`_face_sides`) checked as the convex hull of its face capsules: the segment
-    midway between them swept by the segment ``[-w, w]`` joining them and a ball of their
-    radius (a rounded slab that holds the box but for its long edges).  Two such bodies are
-    apart when their axis segments' closest points are farther apart than the sum of their
-    extents along that direction, ``r + |w . d|`` each (the plane normal to the closest
-    direction separates the axes; sound, and exact for side-by-side links).  A link whose
-    axis capsule is the thicker (a distal link holding its fingertip: covered_tips) keeps
-    it too; every other link is its axis capsule (``w = 0``)."""
+    :func:`_face_sides`) checked as that box: its centre segment swept by its cross-section,
+    the rectangle of half-axes ``u``, ``v`` (:func:`jaxgrasp.hands.box_section`; where the
+    sides are no box's, the rounded slab of the two face capsules: ``u`` joins them, ``v =
+    0``, and a ball of their radius).  Two such bodies are apart when their centre segments'
+    closest points are farther apart than the sum of their extents along that direction,
+    ``r + |u . d| + |v . d|`` each (the plane normal to the closest direction separates the
+    segments; sound, and exact for side-by-side links).  A link whose axis capsule reaches
+    out of the box (a distal link holding its fingertip: covered_tips) keeps it too; every
+    other link is its axis capsule (``u = v = 0``)."""
     hand = ctx.hand
     f_count = hand.num_fingers
     rl = np.broadcast_to(np.asarray(static_value(hand.link_radius)), hand.lower.shape)
-    radii = static_value(hand.link_side_radius)
+    sides, radii = static_value(hand.link_sides), static_value(hand.link_side_radius)
+    used = face_sides(sides, radii, rl)
+    parts = kin_parts(ctx)
     zero = jnp.zeros(())
-    # the pieces: the [J F] axis capsules first, then each box link's slab
+    # the pieces: the [J F] axis capsules first, then each box link
     a_parts, b_parts = [_flat(starts, f_count)], [_flat(ends, f_count)]
-    w_parts = [tuple(jnp.zeros_like(x) for x in a_parts[0])]
+    axis_zero = tuple(jnp.zeros_like(x) for x in a_parts[0])
+    u_parts, v_parts = [axis_zero], [axis_zero]
     pieces, offset = {}, j * f_count
     for jj in range(j):
-        fingers = [f for f in range(f_count) if len(faces[f, jj]) == 2]
-        if not fingers:
+        boxes = []  # (finger, link-frame a, b, u, v, ball radius, inner half-thickness)
+        for f in range(f_count):
+            if len(faces[f, jj]) != 2:
+                continue
+            box = box_section(sides[f, jj], radii[f, jj], used[f, jj])
+            if box is not None:
+                a, b, u, v = box
+                boxes.append((f, a, b, u, v, 0.0, min(np.linalg.norm(u), np.linalg.norm(v))))
+            else:  # the face capsules' slab
+                k0, k1 = faces[f, jj]
+                r = float(min(radii[f, jj, k0], radii[f, jj, k1]))
+                a, b = 0.5 * (sides[f, jj, k0] + sides[f, jj, k1])
+                boxes.append((f, a, b, 0.5 * (sides[f, jj, k0, 0] - sides[f, jj, k1, 0]),
+                              np.zeros(3), r, r))
+        if not boxes:
             continue
-        sides = _side_capsules(ctx, jj)
-        with_sides = np.nonzero(np.any(static_value(hand.link_sides)[:, jj],
-                                       axis=(1, 2, 3)))[0].tolist()
-        s_count = hand.link_sides.shape[2]
-        cols = [(with_sides.index(f) * s_count + faces[f, jj][0],
-                 with_sides.index(f) * s_count + faces[f, jj][1]) for f in fingers]
-        i0, i1 = (np.array(c) for c in zip(*cols))
-        a0, a1, b0, b1 = (_take(sides[e], i) for e in (0, 1) for i in (i0, i1))
-        a_parts.append(tuple(0.5 * (x + y) for x, y in zip(a0, a1)))
-        b_parts.append(tuple(0.5 * (x + y) for x, y in zip(b0, b1)))
-        w_parts.append(tuple(0.5 * (x - y) for x, y in zip(a0, a1)))
-        for i, f in enumerate(fingers):
-            r = float(min(radii[f, jj, k] for k in faces[f, jj]))
-            pieces[(f, jj)] = [(offset + i, r)]
-        offset += len(fingers)
+        pj, rj = parts.joints[jj], parts.rotations[jj]
+
+        def world(i, origin, pj=pj, rj=rj, boxes=boxes):  # boxes' link-frame vectors i
+            return tuple(jnp.stack(  # as [..., L] components
+                [(pj[r][..., bx[0]] if origin else 0.0)
+                 + sum(rj[r][c][..., bx[0]] * float(bx[i][c]) for c in range(3))
+                 for bx in boxes], axis=-1) for r in range(3))
+
+        a_parts.append(world(1, True))
+        b_parts.append(world(2, True))
+        u_parts.append(world(3, False))
+        v_parts.append(world(4, False))
+        for i, bx in enumerate(boxes):
+            pieces[(bx[0], jj)] = (offset + i, bx[5], bx[6])
+        offset += len(boxes)
     shape = np.broadcast_shapes(*(np.shape(x)[:-1] for part in a_parts + b_parts
                                   for x in part))
     cat = lambda parts: tuple(jnp.concatenate(  # noqa: E731
         [jnp.broadcast_to(p[c] + zero, shape + np.shape(p[c])[-1:]) for p in parts], axis=-1)
         for c in range(3))
-    a_all, b_all, w_all = cat(a_parts), cat(b_parts), cat(w_parts)
+    a_all, b_all, u_all, v_all = cat(a_parts), cat(b_parts), cat(u_parts), cat(v_parts)
 
     def of(u):
         f, jj = divmod(u, j)
         axis = [(jj * f_count + f, float(rl[f, jj]))]
-        slab = pieces.get((f, jj))
-        return axis if slab is None else slab + (axis if rl[f, jj] > slab[0][1] else [])
+        box = pieces.get((f, jj))
+        return axis if box is None else [box[:2]] + (axis if rl[f, jj] > box[2] else [])
 
     pairs = [(x, y, rx + ry) for u, v in seg for x, rx in of(u) for y, ry in of(v)]
     if not pairs:
@@ -410,7 +427,7 @@ def _link_collision_faces(ctx, starts, ends, j, seg, faces):
     take = _take
     diff = segment_closest_c(take(a_all, xs), take(b_all, xs), take(a_all, ys), take(b_all, ys))
     d = jnp.sqrt(dot_c(diff, diff))
-    spread = jnp.abs(dot_c(take(w_all, xs), diff)) + jnp.abs(dot_c(take(w_all, ys), diff))
+    spread = sum(jnp.abs(dot_c(take(w, i), diff)) for w in (u_all, v_all) for i in (xs, ys))
     return jnp.all(d >= need.astype(np.float32) + spread / jnp.maximum(d, 1e-12))
 
 

@@ -3,6 +3,7 @@ fingertip choice, bad input, the reach centre, and the fitness of an N-finger ha
 
 import dataclasses
 import functools
+import itertools
 import math
 import os
 import warnings
@@ -486,7 +487,9 @@ def test_link_sides_fill_out_the_link_boxes():
     capsules, posed by forward_kinematics) at random poses, from MuJoCo's geom poses: the
     side capsules lie inside the box's cross-section, both wide side faces' centres are on a
     side capsule's surface, and every long edge lies at most ``rho (sqrt 2 - 1)`` outside
-    them."""
+    them; the box they stand for (``box_section``) has the box's corners."""
+    from jaxgrasp.hands import box_section, face_sides
+
     hand, model = load("allegro")
     data = mujoco.MjData(model)
     root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, hand.info.root_body)
@@ -531,6 +534,14 @@ def test_link_sides_fill_out_the_link_boxes():
                     edge = centre + s1 * half[narrow] * rot[:, narrow] \
                         + s2 * half[wide] * rot[:, wide]
                     assert outside(edge) <= rho * (math.sqrt(2) - 1) + tol
+            used = face_sides(sides, side_r, radius)[f, j]
+            a, b, u, v = (kin.link_rotations[f, j] @ x for x in box_section(
+                sides[f, j], side_r[f, j], used))
+            ours = [kin.joint_positions[f, j] + e + s1 * u + s2 * v for e in (a, b)
+                    for s1 in (1, -1) for s2 in (1, -1)]
+            for signs in itertools.product((1.0, -1.0), repeat=3):
+                corner = centre + rot @ (np.array(signs) * half)
+                assert min(np.linalg.norm(corner - x) for x in ours) < tol
 
 
 def _point_segment(x, a, b):
@@ -701,8 +712,9 @@ def test_unreachable_pairs_never_meet(name):
 @pytest.mark.parametrize("name", ["shadow", "allegro", "shadow_tendon"])
 def test_unreachable_pairs_keep_the_verdict(name, monkeypatch):
     """The self-collision rule without the unreachable pairs and the covered fingertips' pairs
-    gives the verdict of the rule with every pair, genome by genome: random genomes (many of
-    which collide), and for every dropped pair the genomes of a dense sampling that bring it
+    gives the verdict of the rule with every pair, genome by genome (but where that one's
+    test of a box link is cautious about a pair proven apart): random genomes (many of which
+    collide), and for every dropped pair the genomes of a dense sampling that bring it
     closest."""
     from jaxgrasp import fitness as fit
     from jaxgrasp import rules
@@ -734,7 +746,11 @@ def test_unreachable_pairs_keep_the_verdict(name, monkeypatch):
     monkeypatch.setattr(rules, "covered_tips", lambda h: ())
     every = verdicts(full)
     assert 0.05 < every.mean() < 0.95  # both verdicts occur
-    np.testing.assert_array_equal(pruned, every)
+    assert not np.any(every & ~pruned)  # nothing the rule with every pair accepts is rejected
+    # and the dropped pairs never decide a verdict, but for the few genomes where a box
+    # link's separating direction (the closest direction of the centre segments) is not the
+    # best one and the rule with every pair rejects a pair that is proven apart
+    assert np.mean(pruned & ~every) < 1e-3, int(np.sum(pruned & ~every))
 
 
 def test_unreachable_pairs_shadow_count():
@@ -753,10 +769,10 @@ def test_unreachable_pairs_shadow_count():
                                                      frozenset(hand.info.unreachable_pairs),
                                                      rules.covered_tips(hand))]
     assert before == [109, 64, 10]  # 183 pairs
-    assert after[0] == 89  # 20 link pairs never meet
+    assert after[0] == 90  # 19 link pairs never meet (the box link bounded by its corners)
     # every fingertip sphere lies in its distal capsule: the link pairs imply the tip pairs
     assert rules.covered_tips(hand) == (0, 1, 2, 3, 4)
-    assert covered == [89, 0, 0]
+    assert covered == [90, 0, 0]
     sal = salisbury_hand()
     assert sal.info.unreachable_pairs == ()
     assert [len(p) for p in rules.collision_pairs(3, 3, rules.static_link_lengths(sal))] == [
