@@ -307,22 +307,21 @@ def _link_collision_gathered(hand, starts, ends, tips, j, seg, tip_seg, tip_tip)
     tip = tuple(jnp.broadcast_to(x, _batch(x, f_count)) for x in tips)
     col = lambda u: (u % j) * f_count + u // j
 
-    take = _take
     ok = jnp.asarray(True)
     if seg:
         a, b, need = (np.array(c) for c in zip(*_diagonal_order(
             [(col(u), col(v), rl[u // j, u % j] + rl[v // j, v % j]) for u, v in seg])))
-        d2 = segment_distance2_c(take(s_all, a), take(e_all, a), take(s_all, b), take(e_all, b))
+        d2 = segment_distance2_c(_take(s_all, a), _take(e_all, a), _take(s_all, b), _take(e_all, b))
         ok = ok & jnp.all(d2 >= need * need)
     if tip_seg:
         fa, b, need = (np.array(c) for c in zip(*_diagonal_order(
             [(fu, col(v), rt[fu] + rl[v // j, v % j]) for fu, v in tip_seg], symmetric=False)))
-        d2 = point_segment_distance2_c(take(tip, fa), take(s_all, b), take(e_all, b))
+        d2 = point_segment_distance2_c(_take(tip, fa), _take(s_all, b), _take(e_all, b))
         ok = ok & jnp.all(d2 >= need * need)
     if tip_tip:
         fa, fb, need = (np.array(c) for c in zip(*_diagonal_order(
             [(a, b, rt[a] + rt[b]) for a, b in tip_tip])))
-        diff = tuple(x - y for x, y in zip(take(tip, fa), take(tip, fb)))
+        diff = tuple(x - y for x, y in zip(_take(tip, fa), _take(tip, fb)))
         ok = ok & jnp.all(dot_c(diff, diff) >= need * need)
     return ok
 
@@ -424,10 +423,9 @@ def _link_collision_faces(ctx, starts, ends, j, seg, faces):
         return jnp.asarray(True)
     # the pairs gathered into [P] arrays by static slices, one vectorised distance for all
     xs, ys, need = (np.array(c) for c in zip(*_diagonal_order(pairs)))
-    take = _take
-    diff = segment_closest_c(take(a_all, xs), take(b_all, xs), take(a_all, ys), take(b_all, ys))
+    diff = segment_closest_c(_take(a_all, xs), _take(b_all, xs), _take(a_all, ys), _take(b_all, ys))
     d = jnp.sqrt(dot_c(diff, diff))
-    spread = sum(jnp.abs(dot_c(take(w, i), diff)) for w in (u_all, v_all) for i in (xs, ys))
+    spread = sum(jnp.abs(dot_c(_take(w, i), diff)) for w in (u_all, v_all) for i in (xs, ys))
     return jnp.all(d >= need.astype(np.float32) + spread / jnp.maximum(d, 1e-12))
 
 
