@@ -252,8 +252,9 @@ def link_radii(hand: Hand) -> jax.Array:
 def face_sides(link_sides, link_side_radius, link_radius) -> np.ndarray:
     """``[F, J, S]`` bool: the sides (``Hand.link_sides``, NumPy values) that stand for a link
     in the self-collision rule, those at least half as thick as its axis capsule (``link_radius``
-    scalar or ``[F, J]``): a box link's two face capsules, whose union holds its cross-section;
-    the thin edge capsules are left to the object rules."""
+    scalar or ``[F, J]``): a box link's two face capsules, which mark the link as a box link
+    (the rule checks its box, :func:`box_section`, read from the thin edge capsules; where
+    those are no box's, the hull of the two face capsules)."""
     sides, radii = np.asarray(link_sides), np.asarray(link_side_radius)
     rl = np.broadcast_to(np.asarray(link_radius), sides.shape[:2])
     return np.any(sides != 0, axis=(3, 4)) & (radii >= 0.5 * rl[..., None])
