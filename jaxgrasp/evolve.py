@@ -307,21 +307,23 @@ def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
     return rows[(i - c) % jnp.maximum(count, 1)], count
 
 
-def _refill_by_comparison(ok: Array) -> tuple[Array, Array]:
-    """As :func:`_refill_by_scatter`, by two ``[N, N]`` comparison-sums (the GPU form: one
-    kernel each, where XLA splits a cumulative sum into several)."""
+def _refill_by_search(ok: Array) -> tuple[Array, Array]:
+    """As :func:`_refill_by_scatter`, by a cumulative sum and a binary search of it (``log2 N``
+    unrolled gathers; the GPU form: no scatter, and ``N log N`` work where comparison-sums
+    would do ``N^2``, which dominates a batch of searches)."""
     n = ok.shape[0]
     i = jnp.arange(n, dtype=jnp.int32)
-    c = jnp.sum((i[None, :] <= i[:, None]) & ok[None, :], axis=1, dtype=jnp.int32)
+    c = jnp.cumsum(ok.astype(jnp.int32))
     count = c[-1]
     r = (i - c) % jnp.maximum(count, 1)
-    return jnp.sum(c[None, :] <= r[:, None], axis=1, dtype=jnp.int32), count
+    rows = jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32)
+    return jnp.minimum(rows, n - 1), count
 
 
 def _compaction(ok: Array) -> tuple[Array, Array]:
     """``[N]`` int32: for the ``j``-th slot that is not ``ok``, the ``(j mod count)``-th ``ok``
     slot (other entries unspecified); and ``count``, the number of ``ok`` slots."""
-    return _platform_dependent(ok, cpu=_refill_by_scatter, default=_refill_by_comparison)
+    return _platform_dependent(ok, cpu=_refill_by_scatter, default=_refill_by_search)
 
 
 def _top_indices(score: Array, k: int) -> Array:

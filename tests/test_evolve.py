@@ -526,7 +526,7 @@ def _refill_reference(ok):
 
 
 @pytest.mark.parametrize("n", [1, 7, 400, 797])
-@pytest.mark.parametrize("form", ["scatter", "comparison"])
+@pytest.mark.parametrize("form", ["scatter", "search"])
 def test_refill_forms_equal_the_rule(n, form):
     """Each form of the compaction (under vmap and jit) gives the rule's sources, also with
     no and with every slot feasible."""
@@ -605,7 +605,7 @@ def test_run_equals_steps_with_fold_in(search):
 
 
 def test_cpu_and_other_platform_variants_agree():
-    """The GPU/TPU code paths (no CPU-only materialisation; comparison-sum compaction) give the
+    """The GPU/TPU code paths (no CPU-only materialisation; binary-search compaction) give the
     same genomes bit for bit (fitness values up to rounding: the fitness fuses differently);
     checked here on the CPU."""
     def fitness(x):  # about half of the offspring are infeasible

@@ -22,10 +22,10 @@ and one vmapped batch of ``--batch`` searches of ``--batch-generations`` generat
   them instead of stored first.
 * ``nobarrier``: ``tracing.barrier``, the optimization barrier of the sphere area's
   per-finger operands (stored once for XLA:CPU), as the identity.
-* ``refill-scatter`` / ``refill-comparison``: the compaction of infeasible slots
+* ``refill-scatter`` / ``refill-search``: the compaction of infeasible slots
   (``evolve._compaction``) by that form (``evolve._refill_by_*``) on every platform: a
-  cumulative sum and a scatter (the CPU's form) or two ``[N, N]`` comparison-sums (the GPU's
-  form).
+  cumulative sum and a scatter (the CPU's form) or a cumulative sum and its binary search (the
+  GPU's form).
 
 ``a+b`` combines variants. ``--chunk C`` runs the batch in chunks of ``C`` searches;
 ``--generations 0`` skips the paper run.
@@ -50,7 +50,7 @@ import tempfile
 import time
 
 VARIANTS = ("base", "unroll=N", "cmdbuf", "unred", "nostore", "nobarrier", "refill-scatter",
-            "refill-comparison")
+            "refill-search")
 CMDBUF_FLAGS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 
 
