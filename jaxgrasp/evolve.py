@@ -297,27 +297,32 @@ def _pick_rows(second: Array, *arrays: Array) -> tuple[Array, ...]:
     return _platform_dependent(second, *arrays, cpu=_pick_by_gather, default=_pick_by_select)
 
 
-def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
-    """Sources of :func:`_refill_sources` by a cumulative sum and a scatter (the CPU form)."""
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
+def _refill_ranks(ok: Array) -> tuple[Array, Array, Array, Array]:
+    """``(i, c, count, r)`` of ``ok [N]``: the slot indices, the inclusive prefix count of
+    ``ok`` slots, their number, and for each slot the rank ``(i - c) mod count`` of the ``ok``
+    slot it would copy (the ``j``-th slot that is not ok has ``i - c = j``)."""
+    i = jnp.arange(ok.shape[0], dtype=jnp.int32)
     c = jnp.cumsum(ok.astype(jnp.int32))
-    rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
     count = c[-1]
-    return rows[(i - c) % jnp.maximum(count, 1)], count
+    return i, c, count, (i - c) % jnp.maximum(count, 1)
+
+
+def _refill_by_scatter(ok: Array) -> tuple[Array, Array]:
+    """Sources of :func:`_refill_sources`: the ``ok`` slots scattered to their ranks, read at
+    each slot's rank (the CPU form)."""
+    i, c, count, r = _refill_ranks(ok)
+    n = ok.shape[0]
+    rows = jnp.zeros((n,), jnp.int32).at[jnp.where(ok, c - 1, n)].set(i, mode="drop")
+    return rows[r], count
 
 
 def _refill_by_search(ok: Array) -> tuple[Array, Array]:
-    """As :func:`_refill_by_scatter`, by a cumulative sum and a binary search of it (``log2 N``
+    """As :func:`_refill_by_scatter`, by a binary search of the prefix count (``log2 N``
     unrolled gathers; the GPU form: no scatter, and ``N log N`` work where comparison-sums
     would do ``N^2``, which dominates a batch of searches)."""
-    n = ok.shape[0]
-    i = jnp.arange(n, dtype=jnp.int32)
-    c = jnp.cumsum(ok.astype(jnp.int32))
-    count = c[-1]
-    r = (i - c) % jnp.maximum(count, 1)
+    _, c, count, r = _refill_ranks(ok)
     rows = jnp.searchsorted(c, r, side="right", method="scan_unrolled").astype(jnp.int32)
-    return jnp.minimum(rows, n - 1), count
+    return jnp.minimum(rows, ok.shape[0] - 1), count
 
 
 def _compaction(ok: Array) -> tuple[Array, Array]:
