@@ -43,6 +43,7 @@ as the run had them): the same grasps, new verdicts and tables, written to ``--j
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import math
@@ -72,9 +73,10 @@ COLUMNS = ("case", "searches", "candidates", "best holds %", "top holds %",
 PENETRATION_MM = 1.0
 
 
-def run_case(case: dict, seed: int, settings: dict) -> dict:
+def run_case(case: dict, seed: int, settings: dict, pool=None) -> dict:
     """One search of ``case`` with ``jax.random.key(seed)``, its candidates and their hold
-    tests: a record of the numbers above."""
+    tests (on ``pool``, a :func:`jaxgrasp.physics.validation_pool`, when given): a record of
+    the numbers above."""
     import jax
 
     from jaxgrasp.config import candidate_record
@@ -93,7 +95,7 @@ def run_case(case: dict, seed: int, settings: dict) -> dict:
     physics = physics_config(settings)
     t = time.perf_counter()
     found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
-                             config=physics, archive=archive)
+                             config=physics, archive=archive, pool=pool)
     phys = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
     return dict(case=case["name"], seed=seed, candidates=len(found), **verdicts(holds),
@@ -430,10 +432,16 @@ def main(argv=None) -> int:
             touching_markdown=touching_table(runs), runs=runs))
 
     try:
-        with _persistent_cache():  # the searches of equal shapes share one compilation
+        # the searches of equal shapes share one compilation, the hold tests one pool of
+        # processes (its start counts in the first search's hold tests)
+        from jaxgrasp.physics import validation_pool
+
+        pool = (validation_pool(settings["processes"]) if settings["processes"] > 1
+                else contextlib.nullcontext())
+        with _persistent_cache(), pool as pool:
             for case in cases:
                 for seed in range(args.seeds):
-                    r = run_case(case, seed, settings)
+                    r = run_case(case, seed, settings, pool)
                     runs.append(r)
                     write(complete=False)
                     print(f"{case['name']} seed {seed}: {r['holding']}/{r['candidates']} hold, "

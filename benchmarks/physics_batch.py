@@ -3,11 +3,12 @@
     python -m benchmarks.physics_batch [--grasps 32] [--processes N] [--mjx-batch 64]
         [--mjx-steps 50] [--skip-mjx] [--skip-cpu] [--json FILE]
 
-Measures (1) serial CPU MuJoCo hold tests per second, (2) the same on a process pool,
-(3) MJX: compile time and the time of ``--mjx-steps`` vmapped ``mjx.step`` calls for a batch of
-models with the same settings, projected to the hold test's steps per grasp
-(:func:`protocol_steps`: the two squeeze ramps and the six pushes of
-``physics.ValidationConfig``). MJX physics is only timed, not used for verdicts.
+Measures (1) serial CPU MuJoCo hold tests per second, (2) the same on a process pool
+started for the call and (3) on one kept across calls (``physics.validation_pool``), (4) MJX:
+compile time and the time of ``--mjx-steps`` vmapped ``mjx.step`` calls for a batch of models
+with the same settings, projected to the hold test's steps per grasp (:func:`protocol_steps`:
+the two squeeze ramps and the six pushes of ``physics.ValidationConfig``). MJX physics is only
+timed, not used for verdicts.
 
 Results: ``benchmarks/results/physics-batch_<device>.json`` (``<device>`` JAX's default device,
 which runs MJX; ``--json`` elsewhere), overwritten by the next run.
@@ -86,9 +87,21 @@ def main(argv=None) -> dict:
         tp = time.perf_counter() - t
         print(f"pool x{args.processes} (incl. spawn): {len(grasps) / tp:.1f} grasps/s")
         assert [r.success for r in pooled] == [r.success for r in serial]
+        with P.validation_pool(args.processes) as pool:  # kept across calls, as a long run does
+            t = time.perf_counter()
+            P.validate_many(grasps[:1], pool=pool)
+            t_start = time.perf_counter() - t
+            t = time.perf_counter()
+            kept = P.validate_many(grasps, pool=pool)
+            tk = time.perf_counter() - t
+        print(f"kept pool x{args.processes}: {len(grasps) / tk:.1f} grasps/s (first call, one "
+              f"grasp, {t_start:.2f} s: the workers' start)")
+        assert [r.success for r in kept] == [r.success for r in serial]
         result["cpu"] = {"grasps": len(grasps), "held": held, "serial_s": ts,
                          "serial_grasps_per_s": len(grasps) / ts, "pool_processes": args.processes,
-                         "pool_s": tp, "pool_grasps_per_s": len(grasps) / tp}
+                         "pool_s": tp, "pool_grasps_per_s": len(grasps) / tp,
+                         "kept_pool_start_s": t_start, "kept_pool_s": tk,
+                         "kept_pool_grasps_per_s": len(grasps) / tk}
 
     if not args.skip_mjx:
         result["mjx"] = _mjx(P, hand, box, grasps, args.mjx_batch, args.mjx_steps)

@@ -53,6 +53,7 @@ _LAZY = {
     "ValidationResult": ("jaxgrasp.physics", "physics"),
     "validate_grasp": ("jaxgrasp.physics", "physics"),
     "validate_many": ("jaxgrasp.physics", "physics"),
+    "validation_pool": ("jaxgrasp.physics", "physics"),
     "from_mjcf": ("jaxgrasp.mjcf", "physics"),
     "load_mesh": ("jaxgrasp.meshes", "mesh"),
     "plot_convergence": ("jaxgrasp.viz", None),

@@ -29,6 +29,7 @@ stopped (the object in progress is redone).  Exit status: 0, 2 on bad input (one
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -106,8 +107,9 @@ def object_seed(name: str, seed: int) -> int:
     return (zlib.crc32(name.encode()) + seed) % 2**32
 
 
-def grasp_object(args, name: str, path: str) -> dict:
-    """Search, pick and hold-test the grasps of one object; the record of its file."""
+def grasp_object(args, name: str, path: str, pool=None) -> dict:
+    """Search, pick and hold-test the grasps of one object (on ``pool``, a
+    :func:`jaxgrasp.physics.validation_pool`, when given); the record of its file."""
     import jax
 
     from jaxgrasp import config, fitness
@@ -124,7 +126,7 @@ def grasp_object(args, name: str, path: str) -> dict:
     state, archive = run_archived(search, jax.random.key(cfg.seed), cfg.chunk, cfg.candidates,
                                   cfg.candidate_distance, cfg.restarts)
     found = candidate_grasps(search, state, cfg.candidates, cfg.candidate_distance,
-                             processes=args.processes, archive=archive)
+                             processes=args.processes, archive=archive, pool=pool)
     grasps = [config.candidate_record(problem, c) for c in found]
     return {"object": name, "file": os.path.abspath(path), "hand": problem.hand.info.name,
             "seed": cfg.seed, "wrist": cfg.wrist, "unit": "inch",
@@ -171,7 +173,7 @@ def write_summary(out: str, rows: list[dict]) -> None:
     write_text(os.path.join(out, "summary.csv"), "\n".join(lines) + "\n")
 
 
-def _task(args: dict, name: str, path: str) -> tuple[dict, float]:
+def _task(args: dict, name: str, path: str, pool=None) -> tuple[dict, float]:
     """One object's record and seconds (run here or in a Ray worker)."""
     log = os.environ.get("JAXGRASP_DATASET_TASK_LOG")
     if log:  # where a task runs, for tests that stop workers mid-task
@@ -182,13 +184,21 @@ def _task(args: dict, name: str, path: str) -> tuple[dict, float]:
 
     use_compilation_cache(default_cache_dir())  # a worker compiles a shape once, ever
     t0 = time.perf_counter()
-    record = grasp_object(argparse.Namespace(**args), name, path)
+    record = grasp_object(argparse.Namespace(**args), name, path, pool)
     return record, time.perf_counter() - t0
 
 
 def _local(args, todo):
-    for name, path in todo:
-        yield name, _task(vars(args), name, path)
+    """The objects in turn, their hold tests on one pool of processes for the whole run."""
+    try:
+        from jaxgrasp.physics import validation_pool
+    except ModuleNotFoundError as e:
+        raise ConfigError(f"the hold tests need {e.name}: pip install 'jaxgrasp[physics]'") \
+            from None
+    n = args.processes or os.cpu_count() or 1
+    with validation_pool(n) if n > 1 and todo else contextlib.nullcontext() as pool:
+        for name, path in todo:
+            yield name, _task(vars(args), name, path, pool)
 
 
 def _ray(args, todo):

@@ -34,6 +34,7 @@ import dataclasses
 import math
 import multiprocessing
 import os
+import signal
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -56,6 +57,7 @@ __all__ = [
     "squeeze_targets",
     "validate_grasp",
     "validate_many",
+    "validation_pool",
     "HandDesc",
     "ModelJob",
     "hand_desc",
@@ -1227,17 +1229,29 @@ def validate_grasp(hand, obj, q, config: ValidationConfig | None = None) -> Vali
     return _run_job(_job(hand, obj, q, config or ValidationConfig()))
 
 
+def validation_pool(processes: int | None = None):
+    """A pool of ``processes`` (default: the CPU count) MuJoCo worker processes for
+    :func:`validate_many`'s ``pool``, started with "spawn" (this process has JAX threads; fork
+    is unsafe).  Start one and pass it to every call of a long run: a worker imports
+    jaxgrasp (and so jax) when it starts, which takes seconds.  The workers ignore Ctrl-C
+    (the caller's process handles it); use it as a context manager, which ends them."""
+    n = max(1, processes or os.cpu_count() or 1)
+    return multiprocessing.get_context("spawn").Pool(
+        n, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+
+
 def validate_many(grasps: Sequence[tuple[Any, Any, Any]], processes: int | None = None,
-                  config: ValidationConfig | None = None) -> list[ValidationResult]:
-    """Hold test for many ``(hand, object, q)`` grasps on a pool of CPU MuJoCo processes
-    (``processes`` defaults to the CPU count; 1 runs in this process). Workers are
-    started with "spawn" (this process has JAX threads; fork is unsafe)."""
+                  config: ValidationConfig | None = None, pool=None) -> list[ValidationResult]:
+    """Hold test for many ``(hand, object, q)`` grasps on CPU MuJoCo processes: on ``pool``
+    (:func:`validation_pool`, kept across calls) when given, else on a pool of ``processes``
+    started for this call (default: the CPU count; 1 runs in this process)."""
     cfg = config or ValidationConfig()
     jobs = [_job(h, b, q, cfg) for h, b, q in grasps]
+    if pool is not None:
+        return pool.map(_run_job, jobs) if jobs else []
     n = processes or os.cpu_count() or 1
     n = max(1, min(n, len(jobs)))
     if n == 1:
         return [_run_job(j) for j in jobs]
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(n) as pool:
+    with validation_pool(n) as pool:
         return pool.map(_run_job, jobs, chunksize=max(1, len(jobs) // (4 * n)))

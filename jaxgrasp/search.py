@@ -237,7 +237,7 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
                      min_distance: float = 0.2, validate: bool = True,
                      processes: int | None = None, config=None,
-                     archive=None) -> list[dict]:
+                     archive=None, pool=None) -> list[dict]:
     """The best ``k`` distinct grasps of a search that touch the object (at least one
     fingertip), each checked in MuJoCo: a list of dicts (fewer than ``k``, or none, when fewer
     distinct grasps touch), best first in the engine's ranking.
@@ -252,7 +252,8 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     ``genome`` (the pytree), ``rank``, the problem's ``report`` of it, its ``layout``
     ``[F, 4]`` (:meth:`~jaxgrasp.problem.GraspProblem.contact_layout`), and with ``validate``
     the hold test's ``physics`` (:func:`jaxgrasp.physics.validate_many`, a process per CPU
-    core; ``config`` a ``ValidationConfig``) and ``holds``.
+    core, or on ``pool``, a :func:`jaxgrasp.physics.validation_pool` kept across calls;
+    ``config`` a ``ValidationConfig``) and ``holds``.
     """
     problem = search.problem
     chosen = archive_state(search, archive, state, k, min_distance)  # the archive's rule
@@ -270,7 +271,8 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
         for c in out:
             q, seen = problem.pose(c["genome"])
             jobs.append((problem.hand, seen, np.asarray(q)))
-        for c, res in zip(out, validate_many(jobs, processes=processes, config=config)):
+        for c, res in zip(out, validate_many(jobs, processes=processes, config=config,
+                                             pool=pool)):
             c["physics"] = res.to_dict()
             c["holds"] = bool(res.success)
     return out

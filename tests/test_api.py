@@ -31,7 +31,8 @@ EXPORTS = {
     "ContactModel", "contacts_from_box", "epsilon_quality", "force_closure", "grasp_matrix",
     "grasp_isotropy_term", "min_singular_value",
     # physics (the physics extra) and pictures, imported on first use
-    "ValidationConfig", "ValidationResult", "validate_grasp", "validate_many", "from_mjcf",
+    "ValidationConfig", "ValidationResult", "validate_grasp", "validate_many", "validation_pool",
+    "from_mjcf",
     "load_mesh",
     "plot_convergence", "plot_grasp",
 }

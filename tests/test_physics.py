@@ -214,13 +214,19 @@ def test_load_grasp_defaults(tmp_path):
 
 
 def test_validate_many_pool_matches_serial(hand, box):
+    """A pool started for the call and one kept across calls (validation_pool) give the
+    serial results."""
     grasps = [(hand, box, pinch()), (hand, box, OPEN)]
-    pooled = P.validate_many(grasps, processes=2)
     serial = [P.validate_grasp(*g) for g in grasps]
-    assert [r.success for r in pooled] == [True, False]
-    for a, b in zip(pooled, serial, strict=True):
-        for k in P.DIRECTIONS:
-            assert a.directions[k].displacement == pytest.approx(b.directions[k].displacement)
+    runs = [P.validate_many(grasps, processes=2)]
+    with P.validation_pool(2) as pool:
+        runs += [P.validate_many(grasps, pool=pool), P.validate_many(grasps[::-1], pool=pool)[::-1]]
+        assert P.validate_many([], pool=pool) == []
+    for pooled in runs:
+        assert [r.success for r in pooled] == [True, False]
+        for a, b in zip(pooled, serial, strict=True):
+            for k in P.DIRECTIONS:
+                assert a.directions[k].displacement == pytest.approx(b.directions[k].displacement)
 
 
 def test_physics_pick_takes_the_best_restart_that_holds(hand, box):
