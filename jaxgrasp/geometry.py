@@ -21,6 +21,7 @@ __all__ = [
     "convex_hull_2d",
     "comps",
     "dot_c",
+    "vec_mat",
     "atan2_nonneg",
     "disc_rectangle_area",
     "point_segment_distance2",
@@ -47,6 +48,13 @@ def comps(v):
 def dot_c(a, b):
     """Dot product of two vectors in component form."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def vec_mat(v, m):
+    """``v @ m`` for vectors ``v [..., 3]`` and a ``3 x 3`` matrix ``m``, written out as
+    elementwise products: XLA:CPU runs a batched dot with a contraction of 3 slowly."""
+    return jnp.stack([v[..., 0] * m[0, k] + v[..., 1] * m[1, k] + v[..., 2] * m[2, k]
+                      for k in range(3)], axis=-1)
 
 
 def _sqrt0(x):

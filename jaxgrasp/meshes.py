@@ -63,6 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxgrasp.geometry import vec_mat
 from jaxgrasp.objects import ObjectGeometry
 from jaxgrasp.shapes import MARGIN_CAP, _check_pose
 from jaxgrasp.units import INCHES_PER_METRE
@@ -377,11 +378,11 @@ class Mesh:
     def _in(self, p):
         """Hand-frame points ``[..., 3]`` in the load pose's frame."""
         rot, t = self.moved
-        return (p - t) @ rot
+        return vec_mat(p - t, rot)
 
     def _out(self, p, translate=True):
         rot, t = self.moved
-        return p @ rot.T + (t if translate else 0.0)
+        return vec_mat(p, rot.T) + (t if translate else 0.0)
 
     @classmethod
     def tree_unflatten(cls, info, children):
@@ -585,7 +586,7 @@ class Mesh:
         """:class:`MeshQuery` of spheres at ``centres`` (3-tuple of ``[F]``) with distal
         ``directions`` and ``radius`` (``[]`` or ``[F]``, at most ``max_radius``)."""
         p = self._in(jnp.stack(jnp.broadcast_arrays(*centres), -1))
-        u = jnp.stack(jnp.broadcast_arrays(*directions), -1) @ self.moved[0]
+        u = vec_mat(jnp.stack(jnp.broadcast_arrays(*directions), -1), self.moved[0])
         r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
         t, _, d2, d, _, _, _, _, sdf = self._near(p)
         return MeshQuery(p, u, r, d2, d, t, sdf)

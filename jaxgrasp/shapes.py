@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp.geometry import point_segment_distance2_c, segment_distance2_c
+from jaxgrasp.geometry import point_segment_distance2_c, segment_distance2_c, vec_mat
 from jaxgrasp.objects import ObjectGeometry
 from jaxgrasp.tracing import is_concrete
 
@@ -320,11 +320,11 @@ class _Primitive:
     # -- frames
     def to_local(self, points):
         """Object-frame coordinates ``R^T (x - c)`` of hand-frame points ``[..., 3]``."""
-        return (points - self.position) @ self.rotation
+        return vec_mat(points - self.position, self.rotation)
 
     def to_hand(self, local):
         """Hand-frame coordinates ``R x + c`` of object-frame points ``[..., 3]``."""
-        return local @ self.rotation.T + self.position
+        return vec_mat(local, self.rotation.T) + self.position
 
     # -- description
     @property
@@ -379,7 +379,7 @@ class _Primitive:
         """Unit outward normal ``[..., 3]`` (hand frame) at each point's closest surface
         point."""
         _, n, _ = self._closest(self.to_local(points))
-        return n @ self.rotation.T
+        return vec_mat(n, self.rotation.T)
 
     def _sphere_area_impl(self, centers, radius):
         """Surface area (in^2) inside spheres at ``centers [..., 3]`` of ``radius`` (in)."""
@@ -402,7 +402,7 @@ class _Primitive:
         c, n, sdf = self._closest(p)
         rad = jnp.broadcast_to(jnp.asarray(radius, jnp.float32), sdf.shape)
         points = self.to_hand(c).astype(jnp.float32)
-        normals = -(n @ self.rotation.T).astype(jnp.float32)
+        normals = -vec_mat(n, self.rotation.T).astype(jnp.float32)
         return points, normals, sdf < rad + touch_tolerance
 
     def _contact_margin_impl(self, tips):
@@ -416,7 +416,7 @@ class _Primitive:
         """:class:`ShapeQuery` of spheres at ``centres`` (3-tuple of ``[F]``, hand frame) with
         distal ``directions`` (3-tuple of ``[F]``) and ``radius`` (``[]`` or ``[F]``)."""
         p = self.to_local(_stack(centres))
-        u = _stack(directions) @ self.rotation
+        u = vec_mat(_stack(directions), self.rotation)
         r = jnp.broadcast_to(jnp.asarray(radius, p.dtype), p.shape[:-1])
         _, n, sdf = self._closest(p)
         return ShapeQuery(p, u, r, sdf, n)
