@@ -55,9 +55,9 @@ def frame_names(hlo: str, by: str) -> dict[str, str]:
     locs = {k: (f, fn, line) for k, f, fn, line in re.findall(
         r"^(\d+) \{file_name_id=(\d+) function_name_id=(\d+) line=(\d+)",
         _section(hlo, "FileLocations"), re.M)}
-    frames = dict((k, (loc, parent)) for k, loc, parent in re.findall(
+    frames = {k: (loc, parent) for k, loc, parent in re.findall(
         r"^(\d+) \{file_location_id=(\d+) parent_frame_id=(\d+)",
-        _section(hlo, "StackFrames"), re.M))
+        _section(hlo, "StackFrames"), re.M)}
     out = {}
     for fid in frames:
         cur, label = fid, "(no jaxgrasp frame)"
@@ -78,8 +78,8 @@ def frame_names(hlo: str, by: str) -> dict[str, str]:
 
 
 def instruction_frames(hlo: str) -> tuple[dict, dict]:
-    """``(fusion name -> called computation, computation -> its instructions' frame ids)``
-    and the frame ids of top-level instructions (``name -> [id]``)."""
+    """``(fused, own)``: ``fused`` maps each fusion to the frame ids of the instructions of
+    the computation it calls, ``own`` each instruction with a frame to ``[its frame id]``."""
     calls = dict(re.findall(r"^\s*(?:ROOT )?%([\w.\-]+) = [^\n]*? calls=%([\w.\-]+)", hlo, re.M))
     bodies = {m.group(1): re.findall(r"stack_frame_id=(\d+)", m.group(2))
               for m in re.finditer(r"^%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.M | re.S)}
