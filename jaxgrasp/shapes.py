@@ -230,16 +230,20 @@ def _hemisphere_area(r, h, rho, z, big_r):
     return _band_area(ring, zero, zero + 0.5 * math.pi, beta, theta0, rho, z, big_r * big_r)
 
 
-def _golden_min(f, iterations: int = _GOLDEN):
+def _golden_min(f, iterations: int = _GOLDEN, unroll: bool | None = None):
     """Smallest value of a unimodal ``f(t)`` over ``t in [0, 1]`` (golden-section search plus
     both ends; ``f`` maps ``[...]`` parameters to ``[...]`` values, broadcasting a leading
-    axis: the ends and the first two points are one call)."""
+    axis: the ends and the first two points are one call). The steps are a loop on a CPU and
+    unrolled elsewhere (``unroll=None``; ``True``/``False`` forces either): a GPU fuses the
+    unrolled steps into one kernel, where its loop runs each step's kernels from memory, and
+    the CPU runs the loop's small body faster."""
     g = (math.sqrt(5.0) - 1.0) / 2.0
     shape = jax.eval_shape(f, jnp.zeros(())).shape
     first = jnp.asarray([0.0, 1.0, 1.0 - g, g]).reshape((4,) + (1,) * len(shape))
     f0, f_end, f1, f2 = f(jnp.broadcast_to(first, (4, *shape)))
     lo, hi = jnp.zeros_like(f0), jnp.ones_like(f0)
     x1, x2 = hi - g * (hi - lo), lo + g * (hi - lo)
+
     def step(_, state):
         lo, hi, x1, x2, f1, f2 = state
         left = f1 < f2
@@ -250,8 +254,16 @@ def _golden_min(f, iterations: int = _GOLDEN):
         f1, f2 = jnp.where(left, fn, f2), jnp.where(left, f1, fn)
         return lo, hi, x1, x2, f1, f2
 
-    lo, hi, x1, x2, f1, f2 = jax.lax.fori_loop(0, iterations, step,
-                                               (lo, hi, x1, x2, f1, f2))
+    def steps(unrolled):
+        return lambda state: jax.lax.fori_loop(0, iterations, step, state,
+                                               unroll=iterations if unrolled else 1)
+
+    state = (lo, hi, x1, x2, f1, f2)
+    if unroll is None:
+        state = jax.lax.platform_dependent(state, cpu=steps(False), default=steps(True))
+    else:
+        state = steps(unroll)(state)
+    _, _, _, _, f1, f2 = state
     return jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(f0, f_end))
 
 

@@ -1,7 +1,9 @@
 """Primitives (sphere, cylinder, capsule, ellipsoid): exact geometry against float64 brute
 force, sphere areas within 2 % of pi R^2, the contact-plane rule, jit/vmap, the fitness."""
 
+import functools
 import math
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 from _reference import closest_point_ref, patch_area_in_ball_ref, random_rotations, shape_patches
 
+from jaxgrasp import shapes
 from jaxgrasp.objects import GraspObject
 from jaxgrasp.shapes import Capsule, Cylinder, Ellipsoid, Sphere
 
@@ -165,6 +168,26 @@ def test_segment_distances(kind):
     assert np.all(got <= ref + 1e-5)
     gap2 = np.asarray(obj.segment_gap2_c(ac, bc))
     np.testing.assert_allclose(gap2, np.maximum(got, 0) ** 2, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["cylinder", "ellipsoid"])
+def test_segment_distance_forms_agree(kind):
+    """The golden-section search's two forms (a loop on a CPU, unrolled on other devices) give
+    the same segment distances, traced under jit and run eagerly."""
+    obj = SHAPES[kind][0]()
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(64, 3)) * 2 + POS
+    b = a + rng.normal(size=(64, 3))
+    ac = tuple(jnp.asarray(a[:, i], jnp.float32) for i in range(3))
+    bc = tuple(jnp.asarray(b[:, i], jnp.float32) for i in range(3))
+    got, golden = {}, shapes._golden_min
+    for unroll in (False, True):
+        with mock.patch("jaxgrasp.shapes._golden_min",
+                        functools.partial(golden, unroll=unroll)):
+            got[unroll] = np.asarray(jax.jit(obj.segment_signed_distance_c)(ac, bc))
+    plain = np.asarray(obj.segment_signed_distance_c(ac, bc))
+    np.testing.assert_allclose(got[True], got[False], atol=1e-6)
+    np.testing.assert_allclose(plain, got[False], atol=1e-6)
 
 
 def _ellipsoid_sdf_ref(radii, p):
