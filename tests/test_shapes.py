@@ -170,24 +170,32 @@ def test_segment_distances(kind):
     np.testing.assert_allclose(gap2, np.maximum(got, 0) ** 2, atol=1e-5)
 
 
-@pytest.mark.parametrize("kind", ["cylinder", "ellipsoid"])
-def test_segment_distance_forms_agree(kind):
-    """The golden-section search's two forms (a loop on a CPU, unrolled on other devices) give
-    the same segment distances, traced under jit and run eagerly."""
-    obj = SHAPES[kind][0]()
+def test_golden_search_forms_agree():
+    """The golden-section search's two forms (a loop on a CPU, unrolled on other devices)
+    give the same minima, within the search's resolution of a brute-force one, and the
+    cylinder's segment distances agree under either form."""
     rng = np.random.default_rng(5)
+    c = jnp.asarray(rng.uniform(-0.5, 1.5, 64), jnp.float32)  # minima inside and outside
+    k = jnp.asarray(rng.uniform(0.5, 4.0, 64), jnp.float32)
+    f = lambda t: k * jnp.abs(t - c) ** 1.5 + 0.25 * t  # convex: unimodal on [0, 1]
+    loop = jax.jit(lambda: shapes._golden_min(f, unroll=False))()
+    unrolled = jax.jit(lambda: shapes._golden_min(f, unroll=True))()
+    np.testing.assert_allclose(loop, unrolled, atol=1e-6)
+    t = np.linspace(0.0, 1.0, 200001)[:, None]
+    ref = np.min(np.asarray(k) * np.abs(t - np.asarray(c)) ** 1.5 + 0.25 * t, axis=0)
+    np.testing.assert_allclose(loop, ref, atol=1e-4)
+    assert np.all(np.asarray(loop) >= ref - 1e-6)
+
+    obj = SHAPES["cylinder"][0]()
     a = rng.normal(size=(64, 3)) * 2 + POS
     b = a + rng.normal(size=(64, 3))
     ac = tuple(jnp.asarray(a[:, i], jnp.float32) for i in range(3))
     bc = tuple(jnp.asarray(b[:, i], jnp.float32) for i in range(3))
     got, golden = {}, shapes._golden_min
     for unroll in (False, True):
-        with mock.patch("jaxgrasp.shapes._golden_min",
-                        functools.partial(golden, unroll=unroll)):
+        with mock.patch("jaxgrasp.shapes._golden_min", functools.partial(golden, unroll=unroll)):
             got[unroll] = np.asarray(jax.jit(obj.segment_signed_distance_c)(ac, bc))
-    plain = np.asarray(obj.segment_signed_distance_c(ac, bc))
     np.testing.assert_allclose(got[True], got[False], atol=1e-6)
-    np.testing.assert_allclose(plain, got[False], atol=1e-6)
 
 
 def _ellipsoid_sdf_ref(radii, p):
