@@ -234,9 +234,9 @@ def _golden_min(f, iterations: int = _GOLDEN, unroll: bool | None = None):
     """Smallest value of a unimodal ``f(t)`` over ``t in [0, 1]`` (golden-section search plus
     both ends; ``f`` maps ``[...]`` parameters to ``[...]`` values, broadcasting a leading
     axis: the ends and the first two points are one call). The steps are a loop on a CPU and
-    unrolled elsewhere (``unroll=None``; ``True``/``False`` forces either): a GPU fuses the
-    unrolled steps into one kernel, where its loop runs each step's kernels from memory, and
-    the CPU runs the loop's small body faster."""
+    unrolled elsewhere (``unroll=None``; ``True``/``False`` forces either): a GPU runs the
+    unrolled straight-line steps faster than a while loop's iterations, the CPU the loop's
+    small body faster than the unrolled code."""
     g = (math.sqrt(5.0) - 1.0) / 2.0
     shape = jax.eval_shape(f, jnp.zeros(())).shape
     first = jnp.asarray([0.0, 1.0, 1.0 - g, g]).reshape((4,) + (1,) * len(shape))

@@ -194,7 +194,9 @@ def test_golden_search_forms_agree():
     got, golden = {}, shapes._golden_min
     for unroll in (False, True):
         with mock.patch("jaxgrasp.shapes._golden_min", functools.partial(golden, unroll=unroll)):
-            got[unroll] = np.asarray(jax.jit(obj.segment_signed_distance_c)(ac, bc))
+            # a new function per form: jit would reuse the bound method's first trace
+            got[unroll] = np.asarray(jax.jit(lambda a, b: obj.segment_signed_distance_c(a, b))(
+                ac, bc))
     np.testing.assert_allclose(got[True], got[False], atol=1e-6)
 
 
