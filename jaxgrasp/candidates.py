@@ -18,10 +18,11 @@ Two distances:
 * :func:`grasp_distance`, over the genes themselves: the largest difference of any one gene.
 
 A search's population converges: at the end most of its members are copies of one grasp.
-:class:`Archive` keeps the distinct good grasps it passed on the way: after every chunk of
-generations, :func:`archive_update` merges the population into the archive and keeps the best
-``capacity`` members that differ pairwise by more than ``min_distance`` (the same greedy rule
-as :func:`distinct_top_k`), so the candidates come from the whole run, not only its end.
+:class:`Archive` keeps the distinct good grasps it passed on the way: every few generations
+(:data:`jaxgrasp.search.ARCHIVE_EVERY`), :func:`archive_update` merges the population into
+the archive and keeps the best ``capacity`` members that differ pairwise by more than
+``min_distance`` (the same greedy rule as :func:`distinct_top_k`), so the candidates come
+from the whole run, not only its end.
 """
 
 from __future__ import annotations
@@ -93,7 +94,7 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         min_distance: the smallest distance between two candidates (the unit of
             ``distance``; :func:`grasp_distance`: rad).
         distance: ``distance(rows [M, E], row [E]) -> [M]`` over the rows of
-            ``descriptors``.
+            ``descriptors``, symmetric.
         feasible_only: leave out infeasible genomes (default).
         descriptors: ``[N, E]`` what ``distance`` compares (default the genomes; e.g. the
             contact layouts, with :func:`layout_distance`).
@@ -111,12 +112,14 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
             np.asarray(fitness, np.float64).reshape(-1))
         order = order[ok[order]]
     chosen: list[int] = []
+    near = np.zeros(g.shape[0], bool)  # within min_distance of a chosen one
     for i in order:
-        if chosen and np.min(distance(g[chosen], g[i])) <= min_distance:
+        if near[i]:
             continue
         chosen.append(int(i))
         if len(chosen) == k:
             break
+        near |= distance(g, g[i]) <= min_distance  # a distance per chosen, not per candidate
     return np.asarray(chosen, dtype=np.int64)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -155,34 +156,46 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, archive=Non
                 progress=False, checkpoint_dir=None, wall_before=0.0, executor=None):
     """Run the search in chunks (:func:`jaxgrasp.search.run_chunks`) with a progress bar,
     checkpoints and Ctrl-C; the history holds a value per generation (``restarts`` K > 1: a
-    row of K); with ``cfg.candidates`` every chunk's population is merged into the archive of
-    distinct grasps (:func:`jaxgrasp.search.archive_state`). Returns ``(state, history dict,
-    wall seconds, interrupted, archive)``; ``state`` is None if a second Ctrl-C interrupted
-    the initialisation."""
+    row of K); with ``cfg.candidates`` the population is merged into the archive of distinct
+    grasps every :data:`~jaxgrasp.search.ARCHIVE_EVERY` generations
+    (:func:`jaxgrasp.search.archive_due`, :func:`~jaxgrasp.search.archive_state`), whatever
+    ``cfg.chunk``; checkpoints and progress come every ``cfg.chunk``. Returns ``(state,
+    history dict, wall seconds, interrupted, archive)``; ``state`` is None if a second Ctrl-C
+    interrupted the initialisation."""
     import jax
     import numpy as np
 
-    from jaxgrasp.search import ARCHIVE_PER_CANDIDATE, archive_state, best_restart, run_chunks
+    from jaxgrasp.search import (
+        ARCHIVE_EVERY,
+        ARCHIVE_PER_CANDIDATE,
+        archive_due,
+        archive_state,
+        best_restart,
+        run_chunks,
+    )
 
     history = history or {"best": [], "mean": [], "feasible_fraction": []}
+    # with candidates the compiled calls stop at every archive merge too (the same search)
+    step = math.gcd(cfg.chunk, ARCHIVE_EVERY) if cfg.candidates else cfg.chunk
     t0 = time.perf_counter()
     interrupted, stop = False, _StopOnInterrupt()
     try:
-        for state, chunk in run_chunks(search, jax.random.key(cfg.seed), cfg.chunk,  # noqa: B020
+        for state, chunk in run_chunks(search, jax.random.key(cfg.seed), step,  # noqa: B020
                                        restarts=cfg.restarts, state=state, executor=executor):
+            done = int(np.max(state.generation))
+            if cfg.candidates and archive_due(done, cfg.generations):
+                archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE
+                                        * cfg.candidates, cfg.candidate_distance)
             if chunk is not None:
                 for k in history:  # [n], or [K, n] for restarts: stored per generation
                     history[k].extend(np.asarray(getattr(chunk, k)).T.tolist())
-                if cfg.candidates:
-                    archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE
-                                            * cfg.candidates, cfg.candidate_distance)
+            if chunk is not None and (done % cfg.chunk == 0 or done == cfg.generations):
                 if checkpoint_dir:
                     save_checkpoint(checkpoint_dir, cfg, state, history,
                                     wall_before + time.perf_counter() - t0, archive)
                 if progress:
                     best = float(state.best_fitness[() if cfg.restarts == 1 else
                                                     best_restart(search, state)])
-                    done = int(np.max(state.generation))
                     bar = "#" * (30 * done // max(cfg.generations, 1))
                     print(f"\r[{bar:.<30}] {done}/{cfg.generations} generations  best {best:.4f}"
                           f"  {time.perf_counter() - t0:.1f} s", end="", file=sys.stderr,

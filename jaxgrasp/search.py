@@ -12,6 +12,7 @@ Example::
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
 
@@ -23,8 +24,10 @@ from jaxgrasp import evolve
 from jaxgrasp.evolve import EvolutionState, GeneticSearch, History, RunResult
 
 __all__ = [
+    "ARCHIVE_EVERY",
     "ARCHIVE_PER_CANDIDATE",
     "GraspSearch",
+    "archive_due",
     "archive_state",
     "best_restart",
     "candidate_grasps",
@@ -281,16 +284,30 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
 #: Grasps an archive keeps per candidate asked for: room to pick ``k`` distinct ones that hold.
 ARCHIVE_PER_CANDIDATE = 4
 
+#: Generations between two merges of the population into the archive (and the first merge at
+#: the initial population, the last at the end of the schedule): a population replaces the
+#: distinct grasps it passes within tens of generations, so a sparser archive misses them.
+ARCHIVE_EVERY = 10
+
+
+def archive_due(generation: int, total: int, every: int = ARCHIVE_EVERY) -> bool:
+    """Whether the population at ``generation`` (of a schedule of ``total``) is merged into
+    the archive: every ``every`` generations from 0, and at the end."""
+    return generation % every == 0 or generation == total
+
 
 def run_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
-                 min_distance: float = 0.2, restarts: int = 1):
+                 min_distance: float = 0.2, restarts: int = 1, every: int = ARCHIVE_EVERY):
     """The whole schedule of ``search`` (:func:`run_chunks`), with the population merged into
-    an archive of ``ARCHIVE_PER_CANDIDATE * k`` distinct grasps after every chunk
-    (:func:`archive_state`): ``(final state, archive)``, for :func:`candidate_grasps`."""
+    an archive of ``ARCHIVE_PER_CANDIDATE * k`` distinct grasps every ``every`` generations
+    (:func:`archive_due`, :func:`archive_state`): ``(final state, archive)``, for
+    :func:`candidate_grasps`.  The compiled calls run ``gcd(chunk, every)`` generations each,
+    so the archive, like the search, is the same for any ``chunk``."""
     archive = None
-    for state, _ in run_chunks(search, key, chunk, restarts=restarts):
-        archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
-                                min_distance)
+    for state, _ in run_chunks(search, key, math.gcd(chunk, every), restarts=restarts):
+        if archive_due(int(np.max(state.generation)), search.generations, every):
+            archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
+                                    min_distance)
     return state, archive
 
 

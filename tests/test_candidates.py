@@ -172,6 +172,39 @@ def test_contact_layout_against_float64():
     assert search.contact_layouts(flat[:0]).shape == (0, 4 * layouts.shape[1])
 
 
+def test_archive_merges_every_few_generations_whatever_the_chunk(monkeypatch):
+    """``run_archived`` merges the population at generation 0, every ``every`` generations and
+    at the end (``archive_due``), and gives the same archive and final state for any chunk."""
+    import jax
+
+    from jaxgrasp import GraspProblem
+    from jaxgrasp import search as search_mod
+    from jaxgrasp.objects import Box
+    from jaxgrasp.search import archive_due, run_archived
+
+    assert [g for g in range(26) if archive_due(g, 25, every=10)] == [0, 10, 20, 25]
+    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
+        population_size=16, generations=25)
+    merged = []
+    real = search_mod.archive_state
+
+    def counted(search, archive, state, *args):
+        merged.append(int(state.generation))
+        return real(search, archive, state, *args)
+
+    monkeypatch.setattr(search_mod, "archive_state", counted)
+    runs = []
+    for chunk in (25, 4):
+        merged.clear()
+        state, archive = run_archived(search, jax.random.key(3), chunk, 4, every=10)
+        assert merged == [0, 10, 20, 25], chunk
+        runs.append((np.asarray(state.population), archive))
+    for population, archive in runs[1:]:
+        np.testing.assert_array_equal(population, runs[0][0])
+        for a, b in zip(archive, runs[0][1], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 CLI_TINY = ["--preset", "small", "--population", "24", "--generations", "8", "--chunk", "4",
             "--no-progress", "--no-plots", "--compile-threads", "0"]
 
