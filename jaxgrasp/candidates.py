@@ -63,6 +63,11 @@ def layout_distance(a, b) -> np.ndarray:
     ``[...]``."""
     a, b = _per_finger(a), _per_finger(b)
     touch_a, touch_b = a[..., 0] > 0.5, b[..., 0] > 0.5
+    if b.ndim == 2:  # one row b (the greedy choice's call): only its counted fingers
+        cols = np.flatnonzero(touch_b) if touch_b.any() else np.arange(len(touch_b))
+        move2 = np.sum((a[..., cols, 1:] - b[cols, 1:]) ** 2, axis=-1)
+        return np.where(np.any(touch_a != touch_b, axis=-1), np.inf,
+                        np.sqrt(np.max(move2, axis=-1)))
     move = np.sqrt(np.sum((a[..., 1:] - b[..., 1:]) ** 2, axis=-1))   # [..., F]
     counted = touch_a | touch_b
     counted = counted | ~np.any(counted, axis=-1, keepdims=True)
@@ -111,15 +116,21 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         ok = np.asarray(feasible, bool).reshape(-1) & np.isfinite(
             np.asarray(fitness, np.float64).reshape(-1))
         order = order[ok[order]]
+    if min_distance >= 0 and np.all(np.isfinite(g[order])):
+        # a copy of a better row is within min_distance of whatever that one is near (or of
+        # it): only the first of equal rows can be chosen
+        first = np.unique(g[order], axis=0, return_index=True)[1]
+        order = order[np.sort(first)]
+    rows = g[order]
     chosen: list[int] = []
-    near = np.zeros(g.shape[0], bool)  # within min_distance of a chosen one
-    for i in order:
-        if near[i]:
+    near = np.zeros(len(order), bool)  # within min_distance of a chosen one
+    for pos, i in enumerate(order):
+        if near[pos]:
             continue
         chosen.append(int(i))
         if len(chosen) == k:
             break
-        near |= distance(g, g[i]) <= min_distance  # a distance per chosen, not per candidate
+        near |= distance(rows, rows[pos]) <= min_distance  # one distance per chosen grasp
     return np.asarray(chosen, dtype=np.int64)
 
 
