@@ -29,6 +29,7 @@ def test_distinct_top_k_is_the_greedy_choice_and_pairwise_distinct(seed):
     rng = np.random.default_rng(seed)
     g = rng.normal(size=(60, 9)) * 0.3
     g[10:20] = g[0] + 0.01 * rng.normal(size=(10, 9))  # near copies of genome 0
+    g[30:40] = g[rng.integers(0, 60, 10)]  # exact copies of others, better or worse
     fit = rng.normal(size=60)
     fit[0] = 10.0
     feas = rng.random(60) > 0.2
@@ -47,6 +48,19 @@ def test_distinct_top_k_is_the_greedy_choice_and_pairwise_distinct(seed):
         if len(kept) == 8:
             break
     assert idx.tolist() == kept
+
+
+@pytest.mark.parametrize("fingers", [2, 3, 5])
+def test_layout_distance_to_one_row_is_the_broadcast_form(fingers):
+    """Against one row (the greedy choice's call) the distance compares that row's counted
+    fingers only; it equals the general form's value."""
+    rng = np.random.default_rng(fingers)
+    n = 80
+    touch = rng.random((n, fingers, 1)) < 0.4
+    touch[:5] = False  # rows touching nothing
+    lay = np.concatenate([touch, rng.normal(size=(n, fingers, 3))], -1).reshape(n, -1)
+    for b in lay[:20]:
+        np.testing.assert_array_equal(layout_distance(lay, b), layout_distance(lay, b[None]))
 
 
 def test_distance_over_chosen_genes_and_bad_k():
