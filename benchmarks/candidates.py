@@ -12,7 +12,7 @@
 For every case (the cases of :mod:`benchmarks.quality`: presets, random boxes, primitives,
 meshes) and seed it runs ONE search as ``python -m jaxgrasp.run --candidates K`` does
 (:func:`jaxgrasp.search.run_archived`: the population merged into an archive of distinct
-grasps every chunk), takes the best ``K`` distinct candidates
+grasps every 10 generations), takes the best ``K`` distinct candidates
 (:func:`jaxgrasp.search.candidate_grasps`) and hold-tests each in MuJoCo on a process pool.
 Per search it records:
 

@@ -117,8 +117,8 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
             np.asarray(fitness, np.float64).reshape(-1))
         order = order[ok[order]]
     if min_distance >= 0 and np.all(np.isfinite(g[order])):
-        # a copy of a better row is within min_distance of whatever that one is near (or of
-        # it): only the first of equal rows can be chosen
+        # an exact copy of a better-ranked row is near whatever that row is near, and near
+        # that row itself: only the first of equal rows can be chosen
         first = np.unique(g[order], axis=0, return_index=True)[1]
         order = order[np.sort(first)]
     rows = g[order]
