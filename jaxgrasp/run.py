@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
-import math
 import os
 import signal
 import sys
@@ -158,34 +157,24 @@ def search_loop(cfg: RunConfig, search, *, state=None, history=None, archive=Non
     checkpoints and Ctrl-C; the history holds a value per generation (``restarts`` K > 1: a
     row of K); with ``cfg.candidates`` the population is merged into the archive of distinct
     grasps every :data:`~jaxgrasp.search.ARCHIVE_EVERY` generations
-    (:func:`jaxgrasp.search.archive_due`, :func:`~jaxgrasp.search.archive_state`), whatever
-    ``cfg.chunk``; checkpoints and progress come every ``cfg.chunk``. Returns ``(state,
-    history dict, wall seconds, interrupted, archive)``; ``state`` is None if a second Ctrl-C
-    interrupted the initialisation."""
+    (:func:`jaxgrasp.search.run_chunks_archived`), whatever ``cfg.chunk``; checkpoints and
+    progress come every ``cfg.chunk``. Returns ``(state, history dict, wall seconds,
+    interrupted, archive)``; ``state`` is None if a second Ctrl-C interrupted the
+    initialisation."""
     import jax
     import numpy as np
 
-    from jaxgrasp.search import (
-        ARCHIVE_EVERY,
-        ARCHIVE_PER_CANDIDATE,
-        archive_due,
-        archive_state,
-        best_restart,
-        run_chunks,
-    )
+    from jaxgrasp.search import best_restart, run_chunks_archived
 
     history = history or {"best": [], "mean": [], "feasible_fraction": []}
-    # with candidates the compiled calls stop at every archive merge too (the same search)
-    step = math.gcd(cfg.chunk, ARCHIVE_EVERY) if cfg.candidates else cfg.chunk
     t0 = time.perf_counter()
     interrupted, stop = False, _StopOnInterrupt()
     try:
-        for state, chunk in run_chunks(search, jax.random.key(cfg.seed), step,  # noqa: B020
-                                       restarts=cfg.restarts, state=state, executor=executor):
+        for state, chunk, archive in run_chunks_archived(  # noqa: B020
+                search, jax.random.key(cfg.seed), cfg.chunk, cfg.candidates,
+                cfg.candidate_distance, restarts=cfg.restarts, state=state, archive=archive,
+                executor=executor):
             done = int(np.max(state.generation))
-            if cfg.candidates and archive_due(done, cfg.generations):
-                archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE
-                                        * cfg.candidates, cfg.candidate_distance)
             if chunk is not None:
                 for k in history:  # [n], or [K, n] for restarts: stored per generation
                     history[k].extend(np.asarray(getattr(chunk, k)).T.tolist())

@@ -11,6 +11,7 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import functools
 import math
 from collections.abc import Callable, Iterator
@@ -39,6 +40,7 @@ __all__ = [
     "restart_state",
     "run_archived",
     "run_chunks",
+    "run_chunks_archived",
     "run_restarts",
     "state_members",
 ]
@@ -298,17 +300,33 @@ def archive_due(generation: int, total: int, every: int = ARCHIVE_EVERY) -> bool
 
 def run_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
                  min_distance: float = 0.2, restarts: int = 1, every: int = ARCHIVE_EVERY):
-    """The whole schedule of ``search`` (:func:`run_chunks`), with the population merged into
-    an archive of ``ARCHIVE_PER_CANDIDATE * k`` distinct grasps every ``every`` generations
-    (:func:`archive_due`, :func:`archive_state`): ``(final state, archive)``, for
-    :func:`candidate_grasps`.  The compiled calls run ``gcd(chunk, every)`` generations each,
-    so the archive, like the search, is the same for any ``chunk``."""
-    archive = None
-    for state, _ in run_chunks(search, key, math.gcd(chunk, every), restarts=restarts):
-        if archive_due(int(np.max(state.generation)), search.generations, every):
+    """The whole schedule of ``search`` with the population merged into an archive of
+    ``ARCHIVE_PER_CANDIDATE * k`` distinct grasps every ``every`` generations
+    (:func:`run_chunks_archived`): ``(final state, archive)``, for :func:`candidate_grasps`."""
+    last = collections.deque(run_chunks_archived(search, key, chunk, k, min_distance,
+                                                 restarts=restarts, every=every), maxlen=1)
+    state, _, archive = last[0]
+    return state, archive
+
+
+def run_chunks_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
+                        min_distance: float = 0.2, *, restarts: int = 1,
+                        state: EvolutionState | None = None, archive=None,
+                        executor: Executor | None = None, every: int = ARCHIVE_EVERY
+                        ) -> Iterator[tuple[EvolutionState, History | None, object]]:
+    """:func:`run_chunks` with an archive of distinct grasps: ``(state, history, archive)``
+    after each compiled call.  With ``k > 0`` the calls run ``gcd(chunk, every)`` generations
+    and the population is merged into ``archive`` (:func:`archive_state`, capacity
+    ``ARCHIVE_PER_CANDIDATE * k``) where :func:`archive_due`, so the archive, like the search,
+    is the same for any ``chunk``; with ``k = 0`` the calls run ``chunk`` generations and the
+    archive stays as given."""
+    step = math.gcd(chunk, every) if k else chunk
+    for state, history in run_chunks(search, key, step, restarts=restarts, state=state,  # noqa: B020
+                                     executor=executor):
+        if k and archive_due(int(np.max(state.generation)), search.generations, every):
             archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
                                     min_distance)
-    return state, archive
+        yield state, history, archive
 
 
 # -- runs in chunks ----------------------------------------------------------------------------
