@@ -17,12 +17,16 @@ Two distances:
   that differ only in an idle finger's joints hold or slip alike in physics.
 * :func:`grasp_distance`, over the genes themselves: the largest difference of any one gene.
 
+Each has a matrix form over two sets of rows (:func:`layout_distances`,
+:func:`grasp_distances`), which the archive's merge uses.
+
 A search's population converges: at the end most of its members are copies of one grasp.
 :class:`Archive` keeps the distinct good grasps it passed on the way: every few generations
 (:data:`jaxgrasp.search.ARCHIVE_EVERY`), :func:`archive_update` merges the population into
 the archive and keeps the best ``capacity`` members that differ pairwise by more than
 ``min_distance`` (the same greedy rule as :func:`distinct_top_k`), so the candidates come
-from the whole run, not only its end.
+from the whole run, not only its end.  The archive's members already differ pairwise, so the
+merge compares only the incoming genomes with the archive and with each other.
 """
 
 from __future__ import annotations
@@ -32,8 +36,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Archive", "archive_update", "empty_archive", "grasp_distance", "distinct_top_k",
-           "layout_distance", "ranking", "touches"]
+__all__ = ["Archive", "archive_update", "empty_archive", "grasp_distance", "grasp_distances",
+           "distinct_top_k", "layout_distance", "layout_distances", "ranking", "touches"]
+
+#: Elements (pairs times compared numbers) one block of a distance matrix holds at most.
+_BLOCK = 1 << 22
 
 
 def ranking(fitness, feasible, maximize: bool = True) -> np.ndarray:
@@ -53,6 +60,22 @@ def grasp_distance(a, b, angle_genes: Sequence[int] | slice | None = None) -> np
     if angle_genes is not None:
         d = d[..., angle_genes]
     return d.max(axis=-1) if d.shape[-1] else np.zeros(d.shape[:-1])
+
+
+def grasp_distances(a, b) -> np.ndarray:
+    """``[n, m]``: :func:`grasp_distance` (over all genes) between every row of ``a [n, D]``
+    and every row of ``b [m, D]``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return _blocked(lambda x: grasp_distance(x[:, None], b[None]), a, b.size)
+
+
+def _blocked(fn, a: np.ndarray, per_row: int) -> np.ndarray:
+    """``fn(a[i:j])`` over blocks of rows of ``a`` (``per_row`` elements each), stacked: a
+    matrix of distances in pieces of at most :data:`_BLOCK` elements."""
+    step = max(1, _BLOCK // max(1, per_row))
+    if len(a) <= step:
+        return fn(a)
+    return np.concatenate([fn(a[i:i + step]) for i in range(0, len(a), step)])
 
 
 def layout_distance(a, b) -> np.ndarray:
@@ -75,6 +98,30 @@ def layout_distance(a, b) -> np.ndarray:
     return np.where(np.any(touch_a != touch_b, axis=-1), np.inf, d)
 
 
+def layout_distances(a, b) -> np.ndarray:
+    """``[n, m]``: :func:`layout_distance` between every layout of ``a [n, 4 F]`` and every
+    layout of ``b [m, 4 F]`` (the same numbers). Only layouts where the same fingers touch
+    are compared (the others are ``inf`` apart), group by group, over their counted
+    fingers."""
+    a, b = _per_finger(a), _per_finger(b)
+    bit = 1 << np.arange(a.shape[-2])
+    code_a, code_b = (a[..., 0] > 0.5) @ bit, (b[..., 0] > 0.5) @ bit
+    out = np.full((len(a), len(b)), np.inf)
+    for code in np.intersect1d(code_a, code_b):
+        ia, ib = np.flatnonzero(code_a == code), np.flatnonzero(code_b == code)
+        cols = np.flatnonzero(code & bit) if code else np.arange(len(bit))
+        pb = b[ib][:, cols, 1:]
+        out[np.ix_(ia, ib)] = np.sqrt(_blocked(lambda x, pb=pb: _largest_move2(x, pb),
+                                               a[ia][:, cols, 1:], pb.size))
+    return out
+
+
+def _largest_move2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``[n, m]`` the largest squared displacement over the fingers of ``a [n, F, 3]`` and
+    ``b [m, F, 3]``."""
+    return np.max(np.sum((a[:, None] - b[None]) ** 2, axis=-1), axis=-1)
+
+
 def touches(layouts) -> np.ndarray:
     """``[...]`` whether any fingertip touches in flat contact layouts ``[..., 4 F]``
     (:func:`layout_distance`'s descriptors)."""
@@ -84,12 +131,13 @@ def touches(layouts) -> np.ndarray:
 def _per_finger(layouts) -> np.ndarray:
     """Flat contact layouts ``[..., 4 F]`` as ``[..., F, 4]`` (float64)."""
     a = np.asarray(layouts, np.float64)
-    return a.reshape(*a.shape[:-1], -1, 4)
+    return a.reshape(*a.shape[:-1], a.shape[-1] // 4, 4)
 
 
 def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2,
                    distance=grasp_distance, maximize: bool = True,
-                   feasible_only: bool = True, descriptors=None) -> np.ndarray:
+                   feasible_only: bool = True, descriptors=None, distinct: int = 0,
+                   distances=None) -> np.ndarray:
     """Indices of the best ``k`` genomes that differ pairwise by more than ``min_distance``.
 
     Args:
@@ -103,6 +151,13 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         feasible_only: leave out infeasible genomes (default).
         descriptors: ``[N, E]`` what ``distance`` compares (default the genomes; e.g. the
             contact layouts, with :func:`layout_distance`).
+        distinct: the first ``distinct`` rows already differ pairwise by more than
+            ``min_distance`` (an archive's members, :func:`archive_update`): they are not
+            compared with each other, and the choice is the same greedy one made from one
+            matrix of distances from the other rows to all.
+        distances: ``distances(a [n, E], b [m, E]) -> [n, m]``, ``distance`` as a matrix
+            (:func:`layout_distances`, :func:`grasp_distances`; default ``distance``
+            broadcast); used with ``distinct``.
 
     Returns:
         ``[k' <= k]`` int indices into ``genomes``, best first.
@@ -122,6 +177,9 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         first = np.unique(g[order], axis=0, return_index=True)[1]
         order = order[np.sort(first)]
     rows = g[order]
+    if distinct and min_distance >= 0:
+        return order[_greedy_past_distinct(rows, order < distinct, min_distance, distance,
+                                           distances)[:k]]
     chosen: list[int] = []
     near = np.zeros(len(order), bool)  # within min_distance of a chosen one
     for pos, i in enumerate(order):
@@ -132,6 +190,31 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
             break
         near |= distance(rows, rows[pos]) <= min_distance  # one distance per chosen grasp
     return np.asarray(chosen, dtype=np.int64)
+
+
+def _greedy_past_distinct(rows: np.ndarray, old: np.ndarray, min_distance: float, distance,
+                          distances) -> np.ndarray:
+    """Positions in ``rows [M, E]`` (ranked, best first) that the greedy scan of
+    :func:`distinct_top_k` chooses, where the rows marked ``old [M]`` differ pairwise by more
+    than ``min_distance``: an old row is then left out only by a chosen new row ranked above
+    it, so the scan steps through the new rows alone, with their distances to all rows."""
+    old_pos, new_pos = np.flatnonzero(old), np.flatnonzero(~old)
+    if distances is None:
+        distances = lambda a, b: _blocked(lambda x: distance(x[:, None], b[None]), a, b.size)  # noqa: E731
+    new = rows[new_pos]
+    near_old = distances(new, rows[old_pos]) <= min_distance  # [n, o]
+    near_new = distances(new, new) <= min_distance            # [n, n]
+    above = np.searchsorted(old_pos, new_pos)  # old rows ranked above each new row
+    old_free = np.ones(len(old_pos), bool)     # not near a chosen new row ranked above it
+    new_near = np.zeros(len(new_pos), bool)    # near a chosen new row
+    chosen = np.zeros(len(new_pos), bool)
+    for j, a in enumerate(above):
+        if new_near[j] or np.any(near_old[j, :a] & old_free[:a]):
+            continue
+        chosen[j] = True
+        new_near |= near_new[j]
+        old_free[a:] &= ~near_old[j, a:]
+    return np.sort(np.concatenate([old_pos[old_free], new_pos[chosen]]))
 
 
 class Archive(NamedTuple):
@@ -149,13 +232,15 @@ def empty_archive(num_genes: int) -> Archive:
 
 def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
                    min_distance: float = 0.2, maximize: bool = True, describe=None,
-                   distance=grasp_distance, admit=None) -> Archive:
+                   distance=grasp_distance, admit=None, distances=None) -> Archive:
     """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
     ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
     (:func:`distinct_top_k`, ``distance`` over ``describe(genomes [M, D]) -> [M, E]``,
-    default the genomes); the archive's members come first, so ties keep the older one.
-    ``admit(descriptors [M, E]) -> [M]`` bool, when given, leaves out the members it
-    refuses (e.g. grasps that touch nothing)."""
+    default the genomes; ``distances`` its matrix form); the archive's members come first, so
+    ties keep the older one. The archive's members must differ pairwise by more than
+    ``min_distance`` under ``distance``, as every archive made by :func:`empty_archive` and
+    this function with the same two does. ``admit(descriptors [M, E]) -> [M]`` bool, when
+    given, leaves out the members it refuses (e.g. grasps that touch nothing)."""
     d = archive.genomes.shape[-1]
     g = np.concatenate([archive.genomes, np.asarray(genomes, np.float64).reshape(-1, d)])
     f = np.concatenate([archive.fitness, np.asarray(fitness, np.float64).reshape(-1)])
@@ -164,5 +249,6 @@ def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
     if admit is not None:
         ok = ok & np.asarray(admit(g if desc is None else desc), bool).reshape(-1)
     keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,
-                          maximize=maximize, descriptors=desc)
+                          maximize=maximize, descriptors=desc,
+                          distinct=len(archive.fitness), distances=distances)
     return Archive(g[keep], f[keep], ok[keep])

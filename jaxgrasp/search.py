@@ -229,14 +229,20 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
     with at least one fingertip touching the object are kept
     (:func:`jaxgrasp.candidates.touches`): one that touches nothing is no grasp, and the
     hold test would only spend time on it."""
-    from jaxgrasp.candidates import archive_update, empty_archive, layout_distance, touches
+    from jaxgrasp.candidates import (
+        archive_update,
+        empty_archive,
+        layout_distance,
+        layout_distances,
+        touches,
+    )
 
     genomes, fitness, feasible = state_members(state)
     if archive is None:
         archive = empty_archive(genomes.shape[-1])
     return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
                           describe=search.contact_layouts, distance=layout_distance,
-                          admit=touches)
+                          distances=layout_distances, admit=touches)
 
 
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,

@@ -11,7 +11,9 @@ from jaxgrasp.candidates import (
     distinct_top_k,
     empty_archive,
     grasp_distance,
+    grasp_distances,
     layout_distance,
+    layout_distances,
     ranking,
     touches,
 )
@@ -61,6 +63,56 @@ def test_layout_distance_to_one_row_is_the_broadcast_form(fingers):
     lay = np.concatenate([touch, rng.normal(size=(n, fingers, 3))], -1).reshape(n, -1)
     for b in lay[:20]:
         np.testing.assert_array_equal(layout_distance(lay, b), layout_distance(lay, b[None]))
+
+
+def _random_layouts(rng, n, fingers, touch_rate, decimals):
+    touch = (rng.random((n, fingers, 1)) < touch_rate).astype(float)
+    tips = np.round(rng.normal(size=(n, fingers, 3)), decimals)  # rounding: ties and copies
+    return np.concatenate([touch, tips], -1).reshape(n, -1)
+
+
+@pytest.mark.parametrize("block", [1 << 22, 7])
+@pytest.mark.parametrize("fingers", [2, 4])
+def test_distance_matrices_are_the_broadcast_forms(fingers, block, monkeypatch):
+    """The matrix forms (also when cut into blocks of rows) give the broadcast numbers."""
+    import jaxgrasp.candidates as candidates
+
+    monkeypatch.setattr(candidates, "_BLOCK", block)
+    rng = np.random.default_rng(fingers)
+    a, b = (_random_layouts(rng, n, fingers, 0.5, 1) for n in (40, 30))
+    np.testing.assert_array_equal(layout_distances(a, b), layout_distance(a[:, None], b[None]))
+    assert layout_distances(a[:0], b).shape == (0, 30)
+    g, h = rng.normal(size=(40, 6)), rng.normal(size=(30, 6))
+    np.testing.assert_array_equal(grasp_distances(g, h), grasp_distance(g[:, None], h[None]))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_archive_merge_is_the_plain_greedy_choice(seed):
+    """Merging into an archive (whose members differ pairwise, so only the new rows are
+    compared) chooses what the plain greedy scan over all rows chooses: with ties, exact
+    copies of members, rows refused by ``admit`` and a distance of 0; layouts and genes."""
+    rng = np.random.default_rng(seed)
+    fingers = 2 + seed
+    for distance, distances, admit in ((layout_distance, layout_distances, touches),
+                                       (layout_distance, None, None),
+                                       (grasp_distance, grasp_distances, None)):
+        for min_distance in (0.0, 0.3, 1.0):
+            archive = empty_archive(4 * fingers)
+            for _ in range(4):
+                g = _random_layouts(rng, int(rng.integers(1, 60)), fingers, 0.6, 1)
+                if len(archive.fitness):
+                    g = np.concatenate([g, archive.genomes[: len(archive.fitness) // 2 + 1]])
+                f, ok = np.round(rng.normal(size=len(g)), 1), rng.random(len(g)) > 0.2
+                merged = archive_update(archive, g, f, ok, 12, min_distance, distance=distance,
+                                        distances=distances, admit=admit)
+                all_g = np.concatenate([archive.genomes, g])
+                all_ok = np.concatenate([archive.feasible, ok])
+                if admit is not None:
+                    all_ok &= admit(all_g)
+                plain = distinct_top_k(all_g, np.concatenate([archive.fitness, f]), all_ok, 12,
+                                       min_distance, distance=distance)
+                np.testing.assert_array_equal(merged.genomes, all_g[plain])
+                archive = merged
 
 
 def test_distance_over_chosen_genes_and_bad_k():
