@@ -223,6 +223,9 @@ class Archive(NamedTuple):
     genomes: np.ndarray  # [M, D] flat genomes
     fitness: np.ndarray  # [M]
     feasible: np.ndarray  # [M] bool
+    # [M, E] what the distance compares (archive_update's), kept so that a merge describes
+    # only the incoming genomes; None: not kept (described again at the next merge)
+    descriptors: np.ndarray | None = None
 
 
 def empty_archive(num_genes: int) -> Archive:
@@ -232,7 +235,8 @@ def empty_archive(num_genes: int) -> Archive:
 
 def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
                    min_distance: float = 0.2, maximize: bool = True, describe=None,
-                   distance=grasp_distance, admit=None, distances=None) -> Archive:
+                   distance=grasp_distance, admit=None, distances=None,
+                   descriptors=None) -> Archive:
     """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
     ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
     (:func:`distinct_top_k`, ``distance`` over ``describe(genomes [M, D]) -> [M, E]``,
@@ -240,15 +244,26 @@ def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
     ties keep the older one. The archive's members must differ pairwise by more than
     ``min_distance`` under ``distance``, as every archive made by :func:`empty_archive` and
     this function with the same two does. ``admit(descriptors [M, E]) -> [M]`` bool, when
-    given, leaves out the members it refuses (e.g. grasps that touch nothing)."""
+    given, leaves out the members it refuses (e.g. grasps that touch nothing).
+    ``descriptors``: ``describe(genomes)`` already computed (``[N, E]``); the archive keeps
+    its members' descriptors, so a merge describes only what it is not given."""
     d = archive.genomes.shape[-1]
-    g = np.concatenate([archive.genomes, np.asarray(genomes, np.float64).reshape(-1, d)])
+    new = np.asarray(genomes, np.float64).reshape(-1, d)
+    g = np.concatenate([archive.genomes, new])
     f = np.concatenate([archive.fitness, np.asarray(fitness, np.float64).reshape(-1)])
     ok = np.concatenate([archive.feasible, np.asarray(feasible, bool).reshape(-1)])
-    desc = None if describe is None else describe(g)
+    desc = g
+    if describe is not None:
+        old = archive.descriptors
+        if len(archive.fitness) and (old is None or len(old) != len(archive.fitness)):
+            old = describe(archive.genomes)
+        new = np.asarray(describe(new) if descriptors is None else descriptors, np.float64)
+        new = new.reshape(len(g) - len(archive.fitness), new.shape[-1] if new.ndim else 0)
+        desc = np.concatenate([np.asarray(old, np.float64).reshape(-1, new.shape[1]), new]
+                              ) if len(archive.fitness) else new
     if admit is not None:
-        ok = ok & np.asarray(admit(g if desc is None else desc), bool).reshape(-1)
+        ok = ok & np.asarray(admit(desc), bool).reshape(-1)
     keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,
                           maximize=maximize, descriptors=desc,
                           distinct=len(archive.fitness), distances=distances)
-    return Archive(g[keep], f[keep], ok[keep])
+    return Archive(g[keep], f[keep], ok[keep], desc[keep] if describe is not None else None)

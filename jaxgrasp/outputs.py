@@ -25,7 +25,8 @@ def save_checkpoint(directory: str, cfg: RunConfig, state, history: dict, wall: 
     os.makedirs(directory, exist_ok=True)
     save_state(os.path.join(directory, "checkpoint.npz"), state)
     if archive is not None:
-        write_npz(os.path.join(directory, "archive.npz"), **archive._asdict())
+        write_npz(os.path.join(directory, "archive.npz"),
+                  **{k: v for k, v in archive._asdict().items() if v is not None})
     write_npz(os.path.join(directory, "history.npz"), **history, wall=wall)
     write_text(os.path.join(directory, "run_config.json"), json.dumps(cfg.to_dict(), indent=2))
 
@@ -65,7 +66,8 @@ def load_archive(directory: str):
         return None
     try:
         with np.load(path) as a:
-            return Archive(*(a[f] for f in Archive._fields))
+            return Archive(*(a[f] for f in Archive._fields[:3]),
+                           a["descriptors"] if "descriptors" in a else None)
     except (ValueError, KeyError, OSError) as e:
         raise ConfigError(f"--resume {directory}: unreadable archive.npz ({e})") from None
 

@@ -105,6 +105,26 @@ class GraspSearch(GeneticSearch):
         layout = lambda flat: self.problem.contact_layout(self.genome(flat)).reshape(-1)
         return jax.jit(jax.vmap(layout))
 
+    @functools.cached_property
+    def _members_program(self) -> Callable:
+        def members(state):
+            d = state.population.shape[-1]
+            cat = lambda *xs: jnp.concatenate([x.reshape(-1, *x.shape[x.ndim - nd:])  # noqa: E731
+                                               for x, nd in xs])
+            genomes = cat((state.population, 1), (state.best_genome, 1)).reshape(-1, d)
+            return (genomes, cat((state.fitness, 0), (state.best_fitness, 0)),
+                    cat((state.feasible, 0), (state.best_feasible, 0)),
+                    jax.vmap(lambda g: self.problem.contact_layout(self.genome(g)).reshape(-1))(
+                        genomes))
+        return jax.jit(members)
+
+    def members(self, state: EvolutionState) -> tuple[jax.Array, ...]:
+        """``(genomes [M, D], fitness [M], feasible [M], contact layouts [M, 4 F])`` of every
+        member of ``state``'s population and its best (:func:`state_members`, with
+        :meth:`contact_layouts`), as device arrays: one compiled call, dispatched without
+        waiting, so the device computes it in turn with the search's own calls."""
+        return self._members_program(state)
+
     def contact_layouts(self, genomes) -> np.ndarray:
         """``[N, 4 F]`` the flat contact layouts
         (:meth:`~jaxgrasp.problem.GraspProblem.contact_layout`) of flat genomes ``[N, D]``
@@ -221,14 +241,15 @@ def state_members(state: EvolutionState) -> tuple[np.ndarray, np.ndarray, np.nda
 
 
 def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity: int,
-                  min_distance: float = 0.2):
+                  min_distance: float = 0.2, members=None):
     """``archive`` (:class:`jaxgrasp.candidates.Archive`; None: an empty one) with the members
     of ``state`` merged in (:func:`jaxgrasp.candidates.archive_update`), distinct by their
     contact layouts (:meth:`GraspSearch.contact_layouts`,
     :func:`jaxgrasp.candidates.layout_distance`; ``min_distance`` in inches).  Only grasps
     with at least one fingertip touching the object are kept
     (:func:`jaxgrasp.candidates.touches`): one that touches nothing is no grasp, and the
-    hold test would only spend time on it."""
+    hold test would only spend time on it. ``members``: ``state``'s
+    :meth:`GraspSearch.members` already computed (host or device arrays)."""
     from jaxgrasp.candidates import (
         archive_update,
         empty_archive,
@@ -237,12 +258,16 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
         touches,
     )
 
-    genomes, fitness, feasible = state_members(state)
+    if members is None:
+        genomes, fitness, feasible = state_members(state)
+        layouts = None
+    else:
+        genomes, fitness, feasible, layouts = (np.asarray(x) for x in members)
     if archive is None:
         archive = empty_archive(genomes.shape[-1])
     return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
                           describe=search.contact_layouts, distance=layout_distance,
-                          distances=layout_distances, admit=touches)
+                          distances=layout_distances, admit=touches, descriptors=layouts)
 
 
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
@@ -326,13 +351,33 @@ def run_chunks_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
     ``ARCHIVE_PER_CANDIDATE * k``) where :func:`archive_due`, so the archive, like the search,
     is the same for any ``chunk``; with ``k = 0`` the calls run ``chunk`` generations and the
     archive stays as given."""
-    step = math.gcd(chunk, every) if k else chunk
-    for state, history in run_chunks(search, key, step, restarts=restarts, state=state,  # noqa: B020
-                                     executor=executor):
-        if k and archive_due(int(np.max(state.generation)), search.generations, every):
+    if not k:
+        for state, history in run_chunks(search, key, chunk, restarts=restarts,  # noqa: B020
+                                         state=state, executor=executor):
+            yield state, history, archive
+        return
+    # Pipelined: a due state's members (and their contact layouts) are computed on the device
+    # right after its call and before the next call is dispatched, so the host merges them
+    # into the archive while the device runs the next generations.
+    step, total = math.gcd(chunk, every), search.generations
+    start, advance = _chunk_programs(search, key, step, restarts, state, executor)
+    history, fresh = None, state is None  # a given state was merged before it was kept
+    if fresh:
+        state = start()
+    done = int(np.max(state.generation))
+    due = search.members(state) if fresh and archive_due(done, total, every) else None
+    while True:
+        n = min(step, total - done)
+        result = advance(state, n) if n > 0 else None  # dispatched, not waited for
+        if due is not None:
             archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
-                                    min_distance)
-        yield state, history, archive
+                                    min_distance, members=jax.device_get(due))
+        if fresh or history is not None:
+            yield jax.block_until_ready(state), history, archive
+        if result is None:
+            return
+        state, history, done = result.state, result.history, done + n
+        due = search.members(state) if archive_due(done, total, every) else None
 
 
 # -- runs in chunks ----------------------------------------------------------------------------
@@ -352,6 +397,24 @@ def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int
     compile ahead of time in its threads from the first ``next()`` on, side by side (XLA
     compiles with Python's GIL released); default: each when first needed.
     """
+    total = search.generations
+    start, advance = _chunk_programs(search, key, chunk, restarts, state, executor)
+    if state is None:
+        state = start()
+        yield state, None
+    done = int(np.max(state.generation))
+    while done < total:
+        result = advance(state, min(chunk, total - done))
+        state = jax.block_until_ready(result.state)
+        done = int(np.max(state.generation))
+        yield state, result.history
+
+
+def _chunk_programs(search: GraspSearch, key: jax.Array, chunk: int, restarts: int,
+                    state: EvolutionState | None, executor: Executor | None
+                    ) -> tuple[Callable, Callable]:
+    """``(start() -> state, advance(state, n) -> RunResult)`` of :func:`run_chunks`; they
+    dispatch their calls without waiting for them."""
     total = search.generations
     if restarts == 1:
         key_init = jax.random.split(key)[0]
@@ -380,12 +443,4 @@ def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int
         def advance(state, n):
             return run_restarts(search, key, restarts, n, state=state)
 
-    if state is None:
-        state = start()
-        yield state, None
-    done = int(np.max(state.generation))
-    while done < total:
-        result = advance(state, min(chunk, total - done))
-        state = jax.block_until_ready(result.state)
-        done = int(np.max(state.generation))
-        yield state, result.history
+    return start, advance

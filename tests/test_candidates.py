@@ -254,9 +254,9 @@ def test_archive_merges_every_few_generations_whatever_the_chunk(monkeypatch):
     merged = []
     real = search_mod.archive_state
 
-    def counted(search, archive, state, *args):
+    def counted(search, archive, state, *args, **kwargs):
         merged.append(int(state.generation))
-        return real(search, archive, state, *args)
+        return real(search, archive, state, *args, **kwargs)
 
     monkeypatch.setattr(search_mod, "archive_state", counted)
     runs = []
@@ -269,6 +269,39 @@ def test_archive_merges_every_few_generations_whatever_the_chunk(monkeypatch):
         np.testing.assert_array_equal(population, runs[0][0])
         for a, b in zip(archive, runs[0][1], strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_archive_resumed_from_a_checkpoint_is_the_uninterrupted_one(tmp_path):
+    """``run_chunks_archived`` stopped after a few calls, its state and archive kept in a
+    checkpoint (the archive with its members' contact layouts) and continued from there: the
+    same final state and archive as the run that was never stopped."""
+    import itertools
+
+    import jax
+
+    from jaxgrasp import GraspProblem
+    from jaxgrasp.config import resolve
+    from jaxgrasp.evolve import load_state
+    from jaxgrasp.objects import Box
+    from jaxgrasp.outputs import load_archive, save_checkpoint
+    from jaxgrasp.search import run_chunks_archived
+
+    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
+        population_size=16, generations=30)
+    key = jax.random.key(5)
+    whole = list(run_chunks_archived(search, key, 10, 3, every=5))[-1]
+    state, _, archive = list(itertools.islice(run_chunks_archived(search, key, 10, 3, every=5),
+                                              3))[-1]
+    assert int(state.generation) == 10 and archive.descriptors.shape == (len(archive.fitness), 12)
+    save_checkpoint(str(tmp_path), resolve(), state, {"best": []}, 0.0, archive)
+    kept = load_archive(str(tmp_path))
+    resumed = list(run_chunks_archived(search, key, 10, 3, state=load_state(
+        str(tmp_path / "checkpoint.npz")), archive=kept, every=5))
+    assert [int(s.generation) for s, _, _ in resumed] == [15, 20, 25, 30]
+    final_state, _, final_archive = resumed[-1]
+    np.testing.assert_array_equal(final_state.population, whole[0].population)
+    for a, b in zip(final_archive, whole[2], strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 CLI_TINY = ["--preset", "small", "--population", "24", "--generations", "8", "--chunk", "4",
