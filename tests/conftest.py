@@ -46,7 +46,8 @@ def pytest_unconfigure(config):
 
 # The longest files (XLA compilation, end-to-end runs), run first: under ``--dist loadfile``
 # the two workers then end together instead of one of them starting test_run.py last.
-LONGEST_FIRST = ("test_run.py", "test_notebooks.py", "test_baselines.py", "test_evolve.py",
+LONGEST_FIRST = ("test_run.py", "test_dataset.py", "test_notebooks.py", "test_cli_models.py",
+                 "test_candidates.py", "test_mjcf.py", "test_baselines.py", "test_evolve.py",
                  "test_fitness.py", "test_metrics.py", "test_problem.py", "test_benchmarks.py")
 
 

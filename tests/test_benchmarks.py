@@ -96,38 +96,58 @@ def test_fitness_cases_smallest_setting(tmp_path):
 
 def test_candidates_smallest_setting(tmp_path):
     """``benchmarks.candidates`` at its smallest: per search the candidates, those that hold
-    and the reported best's verdict agree with the candidate records it writes."""
+    and the reported best's verdict agree with the candidate records it writes; the pooled
+    summary over two searches (``--table`` of the run with a second, made-up search added)."""
     from benchmarks import candidates
 
     out = tmp_path / "c.json"
-    assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "2",
+    # one seed: a second one runs the same code again (and traces the whole search again)
+    assert candidates.main(["--presets", "small", "--random-boxes", "0", "--seeds", "1",
                             "--objective", "paper", "--weights", "epsilon=2",
                             "--model-kp", "3", "--generations", "2", "--population", "24",
                             "--candidates", "3", "--processes", "1", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
-    assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0, 1]
+    assert doc["complete"] and [r["seed"] for r in doc["runs"]] == [0]
     assert doc["settings"]["weights"] == {"epsilon": 2.0} and doc["settings"]["model_kp"] == 3
     cfg = candidates._config("paper", doc["cases"][0], doc["settings"])  # what each search ran
     assert cfg.weights == {"epsilon": 2.0} and cfg.objective == "paper"
     for r in doc["runs"]:
         holds = [c["holds"] for c in r["records"]]
-        assert 1 <= r["candidates"] == len(holds) <= 3  # grasps that touch (both seeds do)
+        assert 1 <= r["candidates"] == len(holds) <= 3  # grasps that touch
         assert all(any(c["touching"]) for c in r["records"])
         assert r["holding"] == sum(holds) and r["best_holds"] == any(holds)
         assert r["top_holds"] == holds[0]
         assert r["search_s"] > 0 and r["physics_s"] > 0
     pooled = doc["summary"]["pooled"]
-    assert pooled["searches"] == 2
-    assert pooled["best_holds"] == sum(r["best_holds"] for r in doc["runs"]) / 2
-    clean = [[c["holds"] and c["physics"]["max_penetration_mm"] < 1.0 for c in r["records"]]
-             for r in doc["runs"]]
-    assert pooled["best_holds_clean"] == sum(any(c) for c in clean) / 2
-    assert pooled["holding_clean_mean"] == sum(map(sum, clean)) / 2
+    assert pooled["searches"] == 1 and pooled["best_holds"] == doc["runs"][0]["best_holds"]
     # --table: the same tables again from the stored records
     stored = out.read_text()
     assert candidates.main(["--table", str(out)]) == 0
     assert json.loads(out.read_text()) == json.loads(stored)
     assert candidates.main(["--table", str(tmp_path / "none.json")]) == 2
+    # --table pools two searches: the stored one and a copy of it (seed 1) whose first
+    # candidate's verdict is flipped
+    two = json.loads(stored)
+    other = json.loads(json.dumps(two["runs"][0]))
+    first = other["records"][0]
+    first["holds"] = not first["holds"]
+    first["physics"]["max_penetration_mm"] = 0.0
+    holds = [c["holds"] for c in other["records"]]
+    other.update(seed=1, holding=sum(holds), best_holds=any(holds), top_holds=holds[0])
+    two["runs"].append(other)
+    pair = tmp_path / "two.json"
+    pair.write_text(json.dumps(two))
+    assert candidates.main(["--table", str(pair)]) == 0
+    runs = json.loads(pair.read_text())["runs"]
+    both = json.loads(pair.read_text())["summary"]["pooled"]
+    assert both["searches"] == 2 and both["candidates"] == 2 * doc["runs"][0]["candidates"]
+    assert both["best_holds"] == sum(r["best_holds"] for r in runs) / 2
+    assert both["top_holds"] == sum(r["top_holds"] for r in runs) / 2 == 0.5
+    assert both["holding_mean"] == sum(r["holding"] for r in runs) / 2
+    clean = [[c["holds"] and c["physics"]["max_penetration_mm"] < 1.0 for c in r["records"]]
+             for r in runs]
+    assert both["best_holds_clean"] == sum(any(c) for c in clean) / 2
+    assert both["holding_clean_mean"] == sum(map(sum, clean)) / 2
     # --revalidate: the stored grasps hold-tested again; unchanged settings, the same verdicts
     again = tmp_path / "again.json"
     assert candidates.main(["--revalidate", str(out), "--processes", "1",

@@ -31,7 +31,7 @@ def _box_mesh(path, size):
 @pytest.fixture(scope="module")
 def objects(tmp_path_factory):
     folder = tmp_path_factory.mktemp("objects")
-    for i in range(3):  # one shape (one compiled search), three names (three seeds)
+    for i in range(2):  # one shape (one compiled search), two names (two seeds)
         _box_mesh(folder / f"box{i}.obj", (0.03, 0.03, 0.05))
     return folder
 
@@ -68,7 +68,7 @@ def test_without_ray_the_flag_names_the_extra(objects, tmp_path, capsys, monkeyp
 
 def test_a_small_data_set(local_run):
     files = _files(local_run)
-    assert sorted(files) == ["box0.json", "box1.json", "box2.json"]
+    assert sorted(files) == ["box0.json", "box1.json"]
     for name, text in files.items():
         r = json.loads(text)
         assert r["object"] == name[:-5] and r["candidates"] == len(r["grasps"]) <= 2
@@ -78,7 +78,7 @@ def test_a_small_data_set(local_run):
             assert len(g["wrist"]["position"]) == 3
     assert sum(json.loads(t)["candidates"] for t in files.values()) >= 1
     rows = (local_run / "summary.csv").read_text().splitlines()
-    assert rows[0] == ",".join(dataset.SUMMARY_FIELDS) and len(rows) == 4
+    assert rows[0] == ",".join(dataset.SUMMARY_FIELDS) and len(rows) == 3
 
 
 def test_seeds_come_from_the_object_not_the_order(objects, local_run, tmp_path):
@@ -147,7 +147,7 @@ def test_ray_ctrl_c_then_the_same_command_finishes(objects, local_run, tmp_path)
     _, stderr = proc.communicate(timeout=300)
     done = _files(out)
     if proc.returncode == 130:  # interrupted with objects left: they are redone below
-        assert "interrupted" in stderr.decode() and len(done) < 3
+        assert "interrupted" in stderr.decode() and len(done) < 2
     else:  # every object was done before the signal arrived
         assert proc.returncode == 0, stderr.decode()[-2000:]
     assert all(done[f] == _files(local_run)[f] for f in done)  # no half-written file

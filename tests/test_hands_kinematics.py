@@ -271,7 +271,7 @@ def test_any_hand_runs_through_the_fitness_jit_vmap_equal_plain():
         return terms, fit.feasibility(ctx)[1]
 
     batched = jax.jit(jax.vmap(one))(q)
-    for i in (0, 3):
+    for i in (3,):  # one row, not the first (a plain call op by op is slow: seconds a row)
         plain = one(q[i])
         for name in plain[0]:
             tol = 2e-3 if name == "squeeze_rotation" else 1e-5
