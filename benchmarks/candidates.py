@@ -25,9 +25,10 @@ Per search it records:
 * the same two with the penetration of DexGraspBench's acceptance: a candidate counts there
   when it holds and its hand-object penetration at the grasp pose (before the squeeze) is
   under :data:`PENETRATION_MM` = 1 mm;
-* times: the search (compilation excluded, measured with JAX's monitoring events), its
-  compilation, and the hold tests; ``held/s`` = holding candidates per second of search plus
-  hold tests.
+* times: the search (compilation excluded, measured with JAX's monitoring events), the
+  compilation (the search's programs and the candidates' report program), and the hold tests
+  (the candidates' reports and their MuJoCo tests); ``held/s`` = holding candidates per
+  second of search plus hold tests.
 
 Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a JSON file of
 every candidate's record (:func:`slim_record`) with the machine, versions and settings,
@@ -93,13 +94,15 @@ def run_case(case: dict, seed: int, settings: dict, pool=None) -> dict:
                                       cfg.restarts)
         wall = time.perf_counter() - t
     physics = physics_config(settings)
-    t = time.perf_counter()
-    found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
-                             config=physics, archive=archive, pool=pool)
-    phys = time.perf_counter() - t
+    with _CompileTimer() as ct_report:  # the report's program compiles at the first candidate
+        t = time.perf_counter()
+        found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
+                                 config=physics, archive=archive, pool=pool)
+        phys = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
     return dict(case=case["name"], seed=seed, candidates=len(found), **verdicts(holds),
-                search_s=max(wall - ct.total, 0.0), compile_s=ct.total, physics_s=phys,
+                search_s=max(wall - ct.total, 0.0), compile_s=ct.total + ct_report.total,
+                physics_s=max(phys - ct_report.total, 0.0),
                 records=[slim_record(candidate_record(problem, c)) for c in found])
 
 
