@@ -254,13 +254,12 @@ def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
     ok = np.concatenate([archive.feasible, np.asarray(feasible, bool).reshape(-1)])
     desc = g
     if describe is not None:
-        old = archive.descriptors
-        if len(archive.fitness) and (old is None or len(old) != len(archive.fitness)):
-            old = describe(archive.genomes)
-        new = np.asarray(describe(new) if descriptors is None else descriptors, np.float64)
-        new = new.reshape(len(g) - len(archive.fitness), new.shape[-1] if new.ndim else 0)
-        desc = np.concatenate([np.asarray(old, np.float64).reshape(-1, new.shape[1]), new]
-                              ) if len(archive.fitness) else new
+        desc = np.asarray(describe(new) if descriptors is None else descriptors, np.float64)
+        if len(archive.fitness):
+            old = archive.descriptors
+            if old is None or len(old) != len(archive.fitness):
+                old = describe(archive.genomes)
+            desc = np.concatenate([np.asarray(old, np.float64), desc])
     if admit is not None:
         ok = ok & np.asarray(admit(desc), bool).reshape(-1)
     keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,

@@ -100,22 +100,23 @@ class GraspSearch(GeneticSearch):
         return super().run(key, self.check_generations(num_generations, state), *args,
                            state=state)
 
+    def _contact_layout_row(self, flat: jax.Array) -> jax.Array:
+        return self.problem.contact_layout(self.genome(flat)).reshape(-1)
+
     @functools.cached_property
     def _layouts(self) -> Callable:
-        layout = lambda flat: self.problem.contact_layout(self.genome(flat)).reshape(-1)
-        return jax.jit(jax.vmap(layout))
+        return jax.jit(jax.vmap(self._contact_layout_row))
 
     @functools.cached_property
     def _members_program(self) -> Callable:
         def members(state):
             d = state.population.shape[-1]
-            cat = lambda *xs: jnp.concatenate([x.reshape(-1, *x.shape[x.ndim - nd:])  # noqa: E731
-                                               for x, nd in xs])
-            genomes = cat((state.population, 1), (state.best_genome, 1)).reshape(-1, d)
-            return (genomes, cat((state.fitness, 0), (state.best_fitness, 0)),
-                    cat((state.feasible, 0), (state.best_feasible, 0)),
-                    jax.vmap(lambda g: self.problem.contact_layout(self.genome(g)).reshape(-1))(
-                        genomes))
+            genomes = jnp.concatenate([state.population.reshape(-1, d),
+                                       state.best_genome.reshape(-1, d)])
+            fitness = jnp.concatenate([state.fitness.reshape(-1), state.best_fitness.reshape(-1)])
+            feasible = jnp.concatenate([state.feasible.reshape(-1),
+                                        state.best_feasible.reshape(-1)])
+            return genomes, fitness, feasible, jax.vmap(self._contact_layout_row)(genomes)
         return jax.jit(members)
 
     def members(self, state: EvolutionState) -> tuple[jax.Array, ...]:
