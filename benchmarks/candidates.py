@@ -74,20 +74,28 @@ COLUMNS = ("case", "searches", "candidates", "best holds %", "top holds %",
 PENETRATION_MM = 1.0
 
 
-def run_case(case: dict, seed: int, settings: dict, pool=None) -> dict:
+def case_setup(case: dict, settings: dict) -> tuple:
+    """``(cfg, problem, search)`` of ``case``: built once and searched with every seed (the
+    search keeps its compiled programs, so a second seed compiles nothing)."""
+    cfg = _config(settings["objective"], case, settings)
+    cfg = dataclasses.replace(cfg, wrist=settings["wrist"], candidates=settings["candidates"],
+                              candidate_distance=settings["candidate_distance"],
+                              restarts=settings["restarts"])
+    _, problem, _, search = common.grasp_setup(cfg)
+    return cfg, problem, search
+
+
+def run_case(case: dict, seed: int, settings: dict, pool=None, setup=None) -> dict:
     """One search of ``case`` with ``jax.random.key(seed)``, its candidates and their hold
     tests (on ``pool``, a :func:`jaxgrasp.physics.validation_pool`, when given): a record of
-    the numbers above."""
+    the numbers above. ``setup``: the case's :func:`case_setup` (default: built here)."""
     import jax
 
     from jaxgrasp.config import candidate_record
     from jaxgrasp.search import candidate_grasps, run_archived
 
-    cfg = _config(settings["objective"], case, settings)
+    cfg, problem, search = setup or case_setup(case, settings)
     k, dist = settings["candidates"], settings["candidate_distance"]
-    cfg = dataclasses.replace(cfg, wrist=settings["wrist"], candidates=k,
-                              candidate_distance=dist, restarts=settings["restarts"], seed=seed)
-    _, problem, _, search = common.grasp_setup(cfg)
     with _CompileTimer() as ct:
         t = time.perf_counter()
         state, archive = run_archived(search, jax.random.key(seed), cfg.chunk, k, dist,
@@ -443,8 +451,9 @@ def main(argv=None) -> int:
                 else contextlib.nullcontext())
         with _persistent_cache(), pool as pool:
             for case in cases:
+                setup = case_setup(case, settings)
                 for seed in range(args.seeds):
-                    r = run_case(case, seed, settings, pool)
+                    r = run_case(case, seed, settings, pool, setup)
                     runs.append(r)
                     write(complete=False)
                     print(f"{case['name']} seed {seed}: {r['holding']}/{r['candidates']} hold, "

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import functools
 import math
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Executor
 
@@ -60,8 +61,19 @@ class GraspSearch(GeneticSearch):
                  init_transform: Callable | None = None, **config):
         self.problem = problem
         self.generations = int(generations)
+        self._programs: dict = {}  # (what, shapes) -> thunk of a compiled program, kept
+        self._programs_lock = threading.Lock()
         super().__init__(fitness, problem.lower, problem.upper, fitness_args=fitness_args,
                          init_transform=init_transform, **config)
+
+    def _kept(self, spec, make: Callable) -> Callable:
+        """A thunk of ``make()`` run once per hashable ``spec`` on this search and kept: the
+        chunked runs (:func:`run_chunks`) of other keys, e.g. other seeds, with the same
+        shapes share their compiled programs instead of tracing and compiling them again."""
+        with self._programs_lock:
+            if spec not in self._programs:
+                self._programs[spec] = functools.cache(make)
+            return self._programs[spec]
 
     def check_generations(self, num_generations: int | None = None,
                           state: EvolutionState | None = None) -> int:
@@ -411,6 +423,13 @@ def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int
         yield state, result.history
 
 
+def _shapes(tree) -> tuple:
+    """A hashable description of ``tree``'s structure, shapes and dtypes (arrays or
+    ``jax.ShapeDtypeStruct`` leaves)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    return treedef, tuple((tuple(np.shape(x)), str(x.dtype)) for x in leaves)
+
+
 def _chunk_programs(search: GraspSearch, key: jax.Array, chunk: int, restarts: int,
                     state: EvolutionState | None, executor: Executor | None
                     ) -> tuple[Callable, Callable]:
@@ -424,13 +443,15 @@ def _chunk_programs(search: GraspSearch, key: jax.Array, chunk: int, restarts: i
             return functools.cache(make) if executor is None else executor.submit(make).result
 
         if state is None:  # lowered here: its output shapes are the loop's input
-            lowered = search.lower_init(key_init)
-            init, shapes, first = ahead(lowered.compile), lowered.out_info, 0
+            lowered = search._kept(("init", _shapes(key_init)),
+                                  functools.partial(search.lower_init, key_init))()
+            init = ahead(search._kept(("init compiled", _shapes(key_init)), lowered.compile))
+            shapes, first = lowered.out_info, 0
         else:
             init, shapes, first = None, state, int(state.generation)
         lengths = {min(chunk, total - d) for d in range(first, total, chunk)}
-        programs = {n: ahead(functools.partial(search.compile_run, key, n, state=shapes))
-                    for n in lengths}
+        programs = {n: ahead(search._kept(("run", n, _shapes((key, shapes))), functools.partial(
+            search.compile_run, key, n, state=shapes))) for n in lengths}
 
         def start():
             return init()(key_init, *search.fitness_args)

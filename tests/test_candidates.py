@@ -304,6 +304,34 @@ def test_archive_resumed_from_a_checkpoint_is_the_uninterrupted_one(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_second_seed_reuses_the_compiled_programs():
+    """``run_archived`` twice on one search with two keys: the second run compiles nothing
+    (the search keeps its chunk programs) and equals the run of a freshly built search."""
+    import jax
+    import jax.monitoring
+
+    from jaxgrasp import GraspProblem
+    from jaxgrasp.objects import Box
+    from jaxgrasp.search import run_archived
+
+    make = lambda: GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(  # noqa: E731
+        population_size=16, generations=20)
+    search = make()
+    run_archived(search, jax.random.key(0), 10, 3)
+    compiled = []  # JAX's tracing, lowering and compiling events
+    listen = lambda event, *_, **__: compiled.append(event)  # noqa: E731
+    jax.monitoring.register_event_time_span_listener(listen)
+    try:
+        state, archive = run_archived(search, jax.random.key(1), 10, 3)
+    finally:
+        jax.monitoring.unregister_event_time_span_listener(listen)
+    assert not [e for e in compiled if e.startswith("/jax/core/compile/")], compiled
+    fresh_state, fresh_archive = run_archived(make(), jax.random.key(1), 10, 3)
+    np.testing.assert_array_equal(state.population, fresh_state.population)
+    for a, b in zip(archive, fresh_archive, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 CLI_TINY = ["--preset", "small", "--population", "24", "--generations", "8", "--chunk", "4",
             "--no-progress", "--no-plots", "--compile-threads", "0"]
 
