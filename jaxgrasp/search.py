@@ -122,12 +122,7 @@ class GraspSearch(GeneticSearch):
     @functools.cached_property
     def _members_program(self) -> Callable:
         def members(state):
-            d = state.population.shape[-1]
-            genomes = jnp.concatenate([state.population.reshape(-1, d),
-                                       state.best_genome.reshape(-1, d)])
-            fitness = jnp.concatenate([state.fitness.reshape(-1), state.best_fitness.reshape(-1)])
-            feasible = jnp.concatenate([state.feasible.reshape(-1),
-                                        state.best_feasible.reshape(-1)])
+            genomes, fitness, feasible = _member_rows(state)
             return genomes, fitness, feasible, jax.vmap(self._contact_layout_row)(genomes)
         return jax.jit(members)
 
@@ -246,11 +241,16 @@ def physics_pick(hand, obj, search: GeneticSearch, state,
 def state_members(state: EvolutionState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(genomes [N, D], fitness [N], feasible [N])``: every member of ``state``'s
     population and its best (a batched state of restarts: all of theirs), as host arrays."""
+    return tuple(np.asarray(x) for x in _member_rows(state))
+
+
+def _member_rows(state: EvolutionState) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`state_members` as JAX arrays (traceable)."""
     d = state.population.shape[-1]
-    cat = lambda *xs: np.concatenate([np.asarray(x).reshape(-1, *tail) for x, tail in xs])
-    return (cat((state.population, (d,)), (state.best_genome, (d,))),
-            cat((state.fitness, ()), (state.best_fitness, ())),
-            cat((state.feasible, ()), (state.best_feasible, ())))
+    rows = lambda x, best, *row: jnp.concatenate([jnp.reshape(x, (-1, *row)),  # noqa: E731
+                                                  jnp.reshape(best, (-1, *row))])
+    return (rows(state.population, state.best_genome, d),
+            rows(state.fitness, state.best_fitness), rows(state.feasible, state.best_feasible))
 
 
 def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity: int,
@@ -262,7 +262,7 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
     with at least one fingertip touching the object are kept
     (:func:`jaxgrasp.candidates.touches`): one that touches nothing is no grasp, and the
     hold test would only spend time on it. ``members``: ``state``'s
-    :meth:`GraspSearch.members` already computed (host or device arrays)."""
+    :meth:`GraspSearch.members` if already computed (host or device arrays)."""
     from jaxgrasp.candidates import (
         archive_update,
         empty_archive,
@@ -271,11 +271,8 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
         touches,
     )
 
-    if members is None:
-        genomes, fitness, feasible = state_members(state)
-        layouts = None
-    else:
-        genomes, fitness, feasible, layouts = (np.asarray(x) for x in members)
+    genomes, fitness, feasible, layouts = jax.device_get(
+        search.members(state) if members is None else members)
     if archive is None:
         archive = empty_archive(genomes.shape[-1])
     return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
