@@ -132,7 +132,8 @@ def slim_physics(phys: dict) -> dict:
     """A hold test's verdict (``ValidationResult.to_dict()``) without the per-direction
     numbers and squeeze targets; ``failed``: the directions that did not pass."""
     keep = ("success", "max_penetration_mm", "max_penetration_body", "hand_hand_penetration",
-            "fingers_in_contact", "fingers_in_contact_grasp", "squeeze_displacement", "stable")
+            "fingers_in_contact", "fingers_in_contact_grasp", "squeeze_displacement", "stable",
+            "squeeze_kind")
     out = {k: phys[k] for k in keep if k in phys}
     if "directions" in phys:
         out["failed"] = [k for k, v in phys["directions"].items() if not v["passed"]]
@@ -141,7 +142,8 @@ def slim_physics(phys: dict) -> dict:
 
 #: Hold-test settings the benchmark can change: ``ValidationConfig`` field -> flag.
 PHYSICS_FLAGS = {"model_kp": "--model-kp", "squeeze_depth": "--squeeze-depth",
-                 "pregrasp_distance": "--pregrasp-distance", "friction": "--friction"}
+                 "pregrasp_distance": "--pregrasp-distance", "friction": "--friction",
+                 "squeeze_force": "--squeeze-force"}
 _MAY_BE_ZERO = ("squeeze_depth", "pregrasp_distance")
 
 
@@ -172,6 +174,8 @@ def _physics_overrides(args) -> dict:
             kind = "a number >= 0" if zero_ok else "a positive number"
             raise ValueError(f"{flag} must be {kind}, got {value}")
         over[field] = value
+    if args.squeeze is not None:
+        over["squeeze"] = args.squeeze
     return over
 
 
@@ -233,6 +237,10 @@ def parser() -> argparse.ArgumentParser:
                    help="the hold test's fingertip back-off before closing, in (default 0.25)")
     p.add_argument("--friction", type=float, default=None, metavar="MU",
                    help="the hold test's sliding friction (default 0.6)")
+    p.add_argument("--squeeze", choices=("depth", "balanced"), default=None,
+                   help="the hold test's squeeze (default depth; docs/physics.md)")
+    p.add_argument("--squeeze-force", type=float, default=None, metavar="N",
+                   help="the balanced squeeze's total normal force, N (default 10)")
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,
@@ -335,11 +343,17 @@ def revalidate(path: str, out: str | None, physics: dict, processes: int, argv) 
     if "model_kp" in physics:
         settings["model_kp"] = physics["model_kp"]
     t0 = time.perf_counter()
+    from jaxgrasp.config import ConfigError
+
     problems = {}
-    for name in {r["case"] for r in runs}:
-        cfg = dataclasses.replace(_config(settings["objective"], cases[name], settings),
-                                  wrist=settings.get("wrist", "fixed"))
-        problems[name] = common.grasp_setup(cfg)[1]
+    try:
+        for name in {r["case"] for r in runs}:
+            cfg = dataclasses.replace(_config(settings["objective"], cases[name], settings),
+                                      wrist=settings.get("wrist", "fixed"))
+            problems[name] = common.grasp_setup(cfg)[1]
+    except ConfigError as e:
+        print(f"benchmarks.candidates: error: {path}: {e}", file=sys.stderr)
+        return 2
     jobs = []
     for r, c in records:
         problem = problems[r["case"]]
@@ -366,7 +380,7 @@ def revalidate(path: str, out: str | None, physics: dict, processes: int, argv) 
                summary=dict(per_case=per_case, pooled=pooled), table_markdown=table,
                touching_markdown=touching_table(runs))
     common.write_json(out, doc)
-    changed = ", ".join(f"{k}={v:g}" for k, v in physics.items()) or "the stored settings"
+    changed = ", ".join(f"{k}={v}" for k, v in physics.items()) or "the stored settings"
     print(f"jaxgrasp candidates of {path} hold-tested again ({changed}; search times as "
           f"stored, hold tests new)\n")
     print(table + "\n\n" + doc["touching_markdown"])

@@ -26,6 +26,7 @@ TOML layout (every key optional; unknown keys are errors)::
     seed = 0
     restarts = 1                   # independent searches; the best one is reported
     pick = "fitness"               # or "physics": the best restart that holds in MuJoCo
+    squeeze = "depth"              # the hold test's squeeze, or "balanced"
     ...                            # every key of SEARCH_KEYS
 """
 
@@ -58,11 +59,11 @@ class ConfigError(ValueError):
 SEARCH_KEYS = ("population", "generations", "seed", "num_elites", "tournament_size",
                "crossover", "crossover_rate", "crossover_groups", "mutation", "mutation_rate",
                "mutation_scale", "mutation_scale_final", "bounds", "chunk", "restarts", "pick",
-               "candidates", "candidate_distance")
+               "candidates", "candidate_distance", "squeeze")
 _GA_KEYS = ("num_elites", "tournament_size", "crossover", "crossover_rate", "crossover_groups",
             "mutation", "mutation_rate", "mutation_scale", "bounds")
 _RUN_KEYS = ("generations", "seed", "mutation_scale_final", "chunk", "restarts", "pick",
-             "candidates", "candidate_distance")
+             "candidates", "candidate_distance", "squeeze")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,11 +103,21 @@ class RunConfig:
     # reported grasp is the best one that holds
     candidates: int = 0
     candidate_distance: float = 0.2  # in: a touching fingertip moved (candidates.layout_distance)
+    # the hold test's squeeze (physics.ValidationConfig.squeeze) for --pick physics,
+    # --candidates and --validate: "depth" or "balanced"
+    squeeze: str = "depth"
+
+    def hold_test(self):
+        """The :class:`~jaxgrasp.physics.ValidationConfig` of this run's hold tests."""
+        from jaxgrasp.physics import ValidationConfig
+
+        return ValidationConfig(squeeze=self.squeeze)
 
     def search_table(self) -> dict:
-        """The ``[search]`` table (:data:`SEARCH_KEYS`). ``restarts`` only when > 1 and
-        ``pick`` only when not "fitness", so that a single-search run writes (result.json,
-        run_config.json) what versions without them wrote."""
+        """The ``[search]`` table (:data:`SEARCH_KEYS`). ``restarts`` only when > 1,
+        ``pick`` only when not "fitness" and ``squeeze`` only when not "depth", so that a
+        single-search run writes (result.json, run_config.json) what versions without them
+        wrote."""
         d = {k: getattr(self, k) if k in _RUN_KEYS else
              getattr(self.search, "population_size" if k == "population" else k)
              for k in SEARCH_KEYS}
@@ -116,6 +127,8 @@ class RunConfig:
             del d["pick"]
         if d["candidates"] == 0:
             del d["candidates"], d["candidate_distance"]
+        if d["squeeze"] == "depth":
+            del d["squeeze"]
         return d
 
     def to_dict(self) -> dict:
@@ -469,7 +482,8 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
         candidates=_number("candidates", cfg.candidates, integer=True, nonneg=True),
         candidate_distance=_number("candidate_distance", cfg.candidate_distance,
                                    positive=True),
-        pick=_choice("pick", cfg.pick, ["fitness", "physics"]))
+        pick=_choice("pick", cfg.pick, ["fitness", "physics"]),
+        squeeze=_choice("squeeze", cfg.squeeze, ["depth", "balanced"]))
     if run["pick"] == "physics" and run["restarts"] == 1:
         raise ConfigError("pick = physics chooses among restarts: set restarts to 2 or more")
     weights = None

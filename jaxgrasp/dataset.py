@@ -68,6 +68,8 @@ def parser() -> argparse.ArgumentParser:
         help="least fingertip displacement between two grasps touching with the same "
         "fingers, in (default 0.2)")
     add("--objective", default="paper")
+    add("--squeeze", default="depth", metavar="depth|balanced",
+        help="the hold test's squeeze (default depth; docs/physics.md)")
     add("--processes", type=int, default=None, help="hold-test processes (default: CPU count)")
     add("--no-progress", action="store_true")
     add("--ray", nargs="?", const="local", metavar="ADDRESS",
@@ -120,13 +122,15 @@ def grasp_object(args, name: str, path: str, pool=None) -> dict:
         object="mesh", mesh=path, scale=args.scale, wrist=args.wrist, objective=args.objective,
         search=dict(population=args.population, generations=args.generations,
                     seed=object_seed(name, args.seed), restarts=args.restarts,
-                    candidates=args.grasps, candidate_distance=args.candidate_distance)),
+                    candidates=args.grasps, candidate_distance=args.candidate_distance,
+                    squeeze=args.squeeze)),
         valid_weights=set(fitness.TERMS))
     problem, obj, search = config.build(cfg)
     state, archive = run_archived(search, jax.random.key(cfg.seed), cfg.chunk, cfg.candidates,
                                   cfg.candidate_distance, cfg.restarts)
     found = candidate_grasps(search, state, cfg.candidates, cfg.candidate_distance,
-                             processes=args.processes, archive=archive, pool=pool)
+                             processes=args.processes, archive=archive, pool=pool,
+                             config=cfg.hold_test())
     grasps = [config.candidate_record(problem, c) for c in found]
     return {"object": name, "file": os.path.abspath(path), "hand": problem.hand.info.name,
             "seed": cfg.seed, "wrist": cfg.wrist, "unit": "inch",

@@ -47,6 +47,7 @@ __all__ = [
     "INCH",
     "OBJECT_BODY",
     "DIRECTIONS",
+    "SQUEEZES",
     "ValidationConfig",
     "DirectionResult",
     "ValidationResult",
@@ -72,6 +73,7 @@ __all__ = [
 INCH = METRES_PER_INCH  # metres per inch
 OBJECT_BODY = "object"
 DIRECTIONS = ("+x", "-x", "+y", "-y", "+z", "-z")
+SQUEEZES = ("depth", "balanced")  # ValidationConfig.squeeze
 _DIR_VECTORS = {
     "+x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0),
     "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
@@ -104,6 +106,13 @@ class ValidationConfig:
     squeeze_depth: float = 0.2              # in, fingertip target travel towards the object
     squeeze_waypoints: int = 10
     squeeze_substeps: int = 10
+    # "depth": every fingertip's target squeeze_depth towards the object; "balanced": the
+    # fingertips within squeeze_depth press with balanced forces (jaxgrasp.grip) of
+    # squeeze_force N normal force in all, inside friction pyramids of squeeze_friction
+    # (below the test's friction, for a margin); "depth" where no balanced forces exist
+    squeeze: str = "depth"
+    squeeze_force: float = 10.0             # N, the balanced squeeze's total normal force
+    squeeze_friction: float = 0.5           # the friction the balanced forces may use
     force_per_mass: float = 10.0            # N/kg: force = 10 * m  (1 N for 0.1 kg)
     force_duration: float = 2.0             # s per direction
     # DexGraspBench checks the object pose every 50 steps (0.2 s) while the force acts and
@@ -113,6 +122,15 @@ class ValidationConfig:
     max_displacement_m: float = 0.02        # pass if displacement <  2 cm ...
     max_rotation_deg: float = 15.0          # ... and rotation < 15 deg, in every direction
     contact_tolerance: float = 0.02         # in; a finger is "in contact" within this gap
+
+    def __post_init__(self):
+        if self.squeeze not in SQUEEZES:
+            raise ValueError(f"squeeze must be one of {', '.join(SQUEEZES)}, got "
+                             f"{self.squeeze!r}")
+        for name in ("squeeze_force", "squeeze_friction"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
 
     def replace(self, **kw) -> ValidationConfig:
         return dataclasses.replace(self, **kw)
@@ -136,6 +154,7 @@ class ValidationResult:
     fingers_in_contact_grasp: int     # ... at the grasp pose
     squeeze_displacement: float       # m, object motion caused by the squeeze alone
     squeeze_targets: list[list[float]]  # rad, the position-actuator targets used
+    squeeze_kind: str = "depth"       # the squeeze used: "depth" or "balanced"
     stable: bool = True               # False if MuJoCo reported a numerical problem
     max_penetration_body: str | None = None  # the hand body of max_penetration (None: no contact)
 
@@ -156,6 +175,7 @@ class ValidationResult:
             "fingers_in_contact_grasp": int(self.fingers_in_contact_grasp),
             "squeeze_displacement": float(self.squeeze_displacement),
             "squeeze_targets": [[float(a) for a in row] for row in self.squeeze_targets],
+            "squeeze_kind": self.squeeze_kind,
             "stable": bool(self.stable),
             "units": {"displacement": "m", "rotation": "deg", "max_penetration": "in",
                       "hand_hand_penetration": "in", "squeeze_displacement": "m",
@@ -598,7 +618,24 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
     tol_m = cfg.contact_tolerance * INCH
     near0 = _fingers_near(model, data, idx, tol_m)
     box_m = (size_m, pos_m, rot)
-    target = squeeze_targets(model, data, idx, q, box_m, cfg.squeeze_depth * INCH)
+    target, kind = None, "depth"
+    if cfg.squeeze == "balanced":
+        lo = model.actuator_ctrlrange[idx.act.ravel(), 0].reshape(q.shape)
+        hi = model.actuator_ctrlrange[idx.act.ravel(), 1].reshape(q.shape)
+        steps = _balanced_steps(
+            model, data, [([idx.tip_geom[i]], idx.tip_body[i], [[(int(a), 1.0)]
+                                                               for a in idx.dadr[i]])
+                          for i in range(idx.F)],
+            [cfg.kp * np.eye(idx.J)] * idx.F,
+            [(np.maximum(q[i] - lo[i], 0.0), np.maximum(hi[i] - q[i], 0.0))
+             for i in range(idx.F)], [idx.obj_geom], idx.obj_body, cfg, INCH, 1.0)
+        if steps is not None:
+            target, kind = q.copy(), "balanced"
+            for f, step in steps.items():
+                target[f] += step
+            target = np.clip(target, lo, hi)
+    if target is None:
+        target = squeeze_targets(model, data, idx, q, box_m, cfg.squeeze_depth * INCH)
     pregrasp = squeeze_targets(model, data, idx, q, box_m, -cfg.pregrasp_distance * INCH)
 
     # DexGraspBench order: start at the pregrasp (fingertips backed off, so a planned soft
@@ -632,6 +669,7 @@ def _simulate(xml: str, q, box_m, config: ValidationConfig) -> ValidationResult:
         fingers_in_contact_grasp=int(near0),
         squeeze_displacement=squeeze_disp,
         squeeze_targets=target.tolist(),
+        squeeze_kind=kind,
         stable=stable,
         max_penetration_body=deepest,
     )
@@ -1170,7 +1208,20 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
     ho0, hh0, _, deepest = _model_contacts(model, data, sc)
     tol = cfg.contact_tolerance * per_inch
     near0 = _model_fingers_near(model, data, sc, tol)
-    target = stepped(cfg.squeeze_depth * per_inch)
+    target, kind = None, "depth"
+    if cfg.squeeze == "balanced":
+        steps = _balanced_steps(
+            model, data, [(fg.tip_geoms, fg.tip_body, fg.dofs) for fg in sc.fingers],
+            [_finger_stiffness(model, sc, f) for f in range(len(sc.fingers))],
+            [_room(desc, sc, q, f) for f in range(len(sc.fingers))], sc.obj_geoms,
+            sc.obj_body, cfg, per_inch, unit)
+        if steps is not None:
+            target, kind = q.copy(), "balanced"
+            for f, step in steps.items():
+                target[f, sc.fingers[f].independent] += step
+            target = _clip_genome(desc, sc, target)
+    if target is None:
+        target = stepped(cfg.squeeze_depth * per_inch)
     pregrasp = stepped(-cfg.pregrasp_distance * per_inch)
 
     pose(pregrasp)
@@ -1200,9 +1251,86 @@ def _simulate_model(job: ModelJob) -> ValidationResult:
         fingers_in_contact_grasp=int(near0),
         squeeze_displacement=squeeze_disp,
         squeeze_targets=target.tolist(),
+        squeeze_kind=kind,
         stable=stable,
         max_penetration_body=deepest,
     )
+
+
+def _room(desc: HandDesc, sc: _Scene, q: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
+    """How far finger ``f``'s independent entries of ``q`` may move down and up within
+    their joints' ranges (``inf`` for an unlimited joint)."""
+    names = [desc.joint_names[f][j] for j in sc.fingers[f].independent]
+    lo = np.array([sc.ranges.get(n, (-math.inf, math.inf))[0] for n in names])
+    hi = np.array([sc.ranges.get(n, (-math.inf, math.inf))[1] for n in names])
+    row = q[f, sc.fingers[f].independent]
+    return np.maximum(row - lo, 0.0), np.maximum(hi - row, 0.0)
+
+
+def _finger_stiffness(model, sc: _Scene, f: int) -> np.ndarray:
+    """``[k, k]`` servo stiffness (torque per rad) of finger ``f``'s independent genome
+    entries: ``Mᵀ diag(kp) M``, ``M`` the actuators' length change per entry (a joint
+    actuator 1, a fixed tendon its coefficient, a coupled joint its scale)."""
+    fg = sc.fingers[f]
+    dof_of = lambda name: int(model.jnt_dofadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, name)])
+    weights = [dict(cols) for cols in fg.dofs]
+    rows, kp = [], []
+    for a, terms in sc.actuators:
+        row = [sum(coef * w.get(dof_of(name), 0.0) for name, coef in terms) for w in weights]
+        if any(row) and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_AFFINE:
+            rows.append(row)
+            kp.append(-float(model.actuator_biasprm[a, 1]))
+    if not rows:
+        return np.zeros((len(weights), len(weights)))
+    m = np.asarray(rows)
+    return m.T @ (np.asarray(kp)[:, None] * m)
+
+
+def _balanced_steps(model, data, tips: list[tuple[list[int], int, list[list[tuple[int, float]]]]],
+                    stiffness: list[np.ndarray], room: list[tuple[np.ndarray, np.ndarray]],
+                    obj_geoms: list[int], obj_body: int, cfg: ValidationConfig,
+                    per_inch: float, unit: float) -> dict[int, np.ndarray] | None:
+    """The balanced squeeze (:mod:`jaxgrasp.grip`) as ``{finger: target step of its servoed
+    entries}``: the fingertips within ``squeeze_depth`` of the object press it with balanced
+    forces of ``squeeze_force`` N in all (friction pyramids of ``squeeze_friction``); the
+    others keep their grasp angles. ``tips`` [F]: (fingertip geoms, body, per servoed entry
+    its ``(dof, weight)`` columns); ``stiffness`` [F] their ``[k, k]`` servo stiffness.
+    ``room`` [F]: how far each servoed entry may move down and up (>= 0, its joint range);
+    the forces are scaled down together, so that they stay balanced, where a step would leave
+    it. ``None`` when fewer than two fingertips touch or no balanced forces exist. ``data``
+    holds the grasp pose."""
+    from jaxgrasp.grip import balanced_forces, servo_step
+
+    reach = cfg.squeeze_depth * per_inch
+    points, normals, rows = [], [], []
+    for f, (geoms, body, dofs) in enumerate(tips):
+        if not dofs:
+            continue
+        d, ft, g = _nearest(model, data, geoms, obj_geoms)
+        v = (ft[3:] - ft[:3]) * (1.0 if d >= 0 else -1.0)
+        if g < 0 or not np.isfinite(d) or d > reach or np.linalg.norm(v) < 1e-12:
+            continue
+        point = (ft[:3] + ft[3:]) / 2
+        jacp = np.zeros((3, model.nv))
+        mujoco.mj_jac(model, data, jacp, None, point, int(body))
+        jac = np.stack([sum(w * jacp[:, dof] for dof, w in cols) for cols in dofs], axis=1)
+        points.append(point)
+        normals.append(v / np.linalg.norm(v))
+        rows.append((f, jac))
+    if len(points) < 2:
+        return None
+    forces = balanced_forces(np.array(points), np.array(normals), data.xipos[obj_body],
+                             cfg.squeeze_friction, cfg.squeeze_force / unit)
+    if forces is None:
+        return None
+    steps = {f: servo_step(jac, stiffness[f], force)
+             for (f, jac), force in zip(rows, forces, strict=True)}
+    fit = 1.0
+    for f, step in steps.items():
+        down, up = room[f]
+        need = np.where(step < 0, -step / np.maximum(down, 1e-12), step / np.maximum(up, 1e-12))
+        fit = min(fit, 1.0 / max(float(np.max(need, initial=0.0)), 1e-12))
+    return {f: fit * step for f, step in steps.items()}
 
 
 def _job(hand, obj, q, config: ValidationConfig):

@@ -74,6 +74,9 @@ def parser() -> argparse.ArgumentParser:
     add("--candidate-distance", type=float, metavar="D", help="the least displacement of a "
         "touching fingertip between two candidates touching with the same fingers, in "
         "(default 0.2)")
+    add("--squeeze", metavar="depth|balanced", help="the hold test's squeeze: every fingertip "
+        "pushed 0.2 in towards the object (default), or the touching fingertips pressing with "
+        "balanced forces (docs/physics.md)")
     add("--objective", help=f"base weights: {', '.join(OBJECTIVES)} (default paper)")
     add("--weights", nargs="+", metavar="NAME=VALUE", help="override single weights")
     add("--sphere-radius", type=float,
@@ -122,7 +125,8 @@ def config_from_args(args) -> RunConfig:
                  search=dict(population=args.population, generations=args.generations,
                              seed=args.seed, chunk=args.chunk, restarts=args.restarts,
                              pick=args.pick, candidates=args.candidates,
-                             candidate_distance=args.candidate_distance))
+                             candidate_distance=args.candidate_distance,
+                             squeeze=args.squeeze))
     return config.resolve(toml=toml, flags=flags, valid_weights=set(fitness.TERMS))
 
 
@@ -252,18 +256,20 @@ def _main(args) -> int:
         try:  # the hold test needs mujoco
             if cfg.candidates:  # from the archive and every restart's final population
                 candidates = candidate_grasps(search, state, cfg.candidates,
-                                              cfg.candidate_distance, archive=archive)
+                                              cfg.candidate_distance, archive=archive,
+                                              config=cfg.hold_test())
             if cfg.restarts > 1:  # report, plot and write the winning restart
                 restarts, w = state, best_restart(search, state)
                 if cfg.pick == "physics":
-                    w, held = physics_pick(problem.hand, box, search, state)
+                    w, held = physics_pick(problem.hand, box, search, state,
+                                           config=cfg.hold_test())
                 state = restart_state(state, w)
                 history = {k: np.asarray(v, float).reshape(-1, cfg.restarts)[:, w].tolist()
                            for k, v in history.items()}
             result = config.result_record(cfg, problem, search, state, history, wall,
                                           restarts=restarts, held=held, candidates=candidates)
             if args.validate:
-                result["validation"] = validate_result(result)
+                result["validation"] = validate_result(result, cfg.hold_test())
         except ModuleNotFoundError as e:
             if e.name != "mujoco":
                 raise

@@ -220,10 +220,11 @@ def pick_held(search: GeneticSearch, best_fitness, best_feasible, held) -> int:
 
 
 def physics_pick(hand, obj, search: GeneticSearch, state,
-                 processes: int | None = None) -> tuple[int, list[bool]]:
+                 processes: int | None = None, config=None) -> tuple[int, list[bool]]:
     """``(winner, held)``: the MuJoCo hold test (:func:`jaxgrasp.physics.validate_many`,
-    default settings) of every restart's best grasp, ``held [K]`` bool, and the best restart
-    in the engine's ranking that holds (the engine's best when none does). Needs mujoco."""
+    ``config`` a ``ValidationConfig``, default: the default settings) of every restart's
+    best grasp, ``held [K]`` bool, and the best restart in the engine's ranking that holds
+    (the engine's best when none does). Needs mujoco."""
     from jaxgrasp.physics import validate_many
 
     k = int(state.best_fitness.shape[0])
@@ -233,7 +234,7 @@ def physics_pick(hand, obj, search: GeneticSearch, state,
     for g in genomes:  # each grasp as its hand sees the object (a free wrist moves it)
         q, seen = problem.pose(g, obj) if problem is not None else (g, obj)
         jobs.append((hand, seen, q))
-    results = validate_many(jobs, processes=processes)
+    results = validate_many(jobs, processes=processes, config=config)
     held = [bool(r.success) for r in results]
     return pick_held(search, state.best_fitness, state.best_feasible, held), held
 

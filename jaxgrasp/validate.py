@@ -235,7 +235,7 @@ def _json_safe(x):
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        from jaxgrasp.physics import ValidationConfig, validate_grasp, validate_many
+        from jaxgrasp.physics import SQUEEZES, ValidationConfig, validate_grasp, validate_many
     except ModuleNotFoundError as e:
         print(f"error: the hold test needs {e.name}: pip install 'jaxgrasp[physics]'",
               file=sys.stderr)
@@ -251,6 +251,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--squeeze-depth", type=float, default=d.squeeze_depth,
                    help=f"fingertip squeeze travel towards the object, in (default "
                         f"{d.squeeze_depth})")
+    p.add_argument("--squeeze", choices=SQUEEZES, default=d.squeeze,
+                   help="depth: every fingertip's target moves --squeeze-depth towards the "
+                        "object; balanced: the fingertips within --squeeze-depth press with "
+                        "balanced forces (default depth)")
+    p.add_argument("--squeeze-force", type=float, default=d.squeeze_force,
+                   help=f"the balanced squeeze's total normal force, N (default "
+                        f"{d.squeeze_force:g})")
+    p.add_argument("--squeeze-friction", type=float, default=d.squeeze_friction,
+                   help=f"the friction coefficient the balanced forces may use (default "
+                        f"{d.squeeze_friction:g})")
     p.add_argument("--kp", type=float, default=d.kp,
                    help=f"position-actuator stiffness of the built-in hand, N m/rad (default "
                         f"{d.kp})")
@@ -266,9 +276,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: --model-kp must be a positive number, got {args.model_kp}",
               file=sys.stderr)
         return 2
-    cfg = d.replace(squeeze_depth=args.squeeze_depth, kp=args.kp, model_kp=args.model_kp,
-                    force_per_mass=args.force_per_mass,
-                    friction=(args.friction, d.friction[1]))
+    try:
+        cfg = d.replace(squeeze_depth=args.squeeze_depth, kp=args.kp, model_kp=args.model_kp,
+                        force_per_mass=args.force_per_mass,
+                        friction=(args.friction, d.friction[1]), squeeze=args.squeeze,
+                        squeeze_force=args.squeeze_force,
+                        squeeze_friction=args.squeeze_friction)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     try:
         grasps = [load_grasp(r) for r in args.results]
     except GraspFileError as e:

@@ -106,6 +106,59 @@ def test_pinch_grasp_holds(hand, box):
     json.dumps(d)
 
 
+def _object_wrench(model, data, obj_geom, obj_body):
+    """(sum of normal forces, net force [3], net torque [3] about the centre of mass) of the
+    contacts on the object, N and N m, from MuJoCo's contact forces."""
+    total, force, torque = 0.0, np.zeros(3), np.zeros(3)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if obj_geom not in (c.geom1, c.geom2):
+            continue
+        f6 = np.zeros(6)
+        mujoco.mj_contactForce(model, data, i, f6)
+        f = c.frame.reshape(3, 3).T @ f6[:3] * (-1.0 if c.geom1 == obj_geom else 1.0)
+        total += f6[0]
+        force += f
+        torque += np.cross(c.pos - data.xipos[obj_body], f)
+    return total, force, torque
+
+
+def test_balanced_squeeze_presses_with_the_asked_force_in_equilibrium(hand, box):
+    """The balanced squeeze's targets, held against the object fixed in place, give contact
+    forces (MuJoCo's) whose normal parts sum to ``squeeze_force`` and whose net force and
+    torque on the object vanish; the free object hardly moves in the squeeze, and holds."""
+    cfg = P.ValidationConfig(squeeze="balanced")
+    r = P.validate_grasp(hand, box, pinch(), cfg)
+    assert r.squeeze_kind == "balanced" and r.success, r.verdict()
+    assert r.squeeze_displacement < 1e-4  # m
+    assert r.to_dict()["squeeze_kind"] == "balanced"
+    m = P.model_from(hand, box, free_object=False, config=cfg)
+    d = mujoco.MjData(m)
+    idx = P._index(m)
+    P._set_hand(m, d, idx, pinch())
+    d.ctrl[idx.act.ravel()] = np.ravel(r.squeeze_targets)
+    mujoco.mj_step(m, d, nstep=500)
+    total, force, torque = _object_wrench(m, d, idx.obj_geom, idx.obj_body)
+    assert total == pytest.approx(cfg.squeeze_force, rel=0.02)
+    assert np.linalg.norm(force) < 0.01 * total
+    assert np.linalg.norm(torque) < 0.01 * total * 0.0254  # N m, against 1 in of lever
+
+
+def test_balanced_squeeze_needs_two_touching_fingertips(hand, box):
+    q = OPEN.copy()
+    q[2] = pinch()[2]  # only the thumb touches: nothing to balance it, the depth squeeze
+    r = P.validate_grasp(hand, box, q, P.ValidationConfig(squeeze="balanced"))
+    assert r.squeeze_kind == "depth" and not r.success
+    assert P.validate_grasp(hand, box, pinch()).squeeze_kind == "depth"  # the default
+
+
+@pytest.mark.parametrize("bad", [dict(squeeze="hard"), dict(squeeze_force=0.0),
+                                 dict(squeeze_force=float("nan")), dict(squeeze_friction=-1.0)])
+def test_bad_squeeze_settings_are_refused(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        P.ValidationConfig(**bad)
+
+
 def test_a_diverging_simulation_never_holds(hand, box):
     """MuJoCo resets a diverging simulation to its start, where the object has not moved: the
     verdict must still be a failure (a force far beyond any contact's strength diverges)."""
@@ -165,6 +218,10 @@ def test_cli_writes_json_and_exit_codes(tmp_path, capsys):
     assert main([str(bad)]) == 1
     assert capsys.readouterr().out.startswith("FAILS")
     assert validate_result(json.loads(good.read_text()))["success"]
+    assert main([str(good), "--squeeze", "balanced", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["squeeze_kind"] == rep["config"]["squeeze"] == "balanced"
+    assert rep["config"]["squeeze_force"] == P.ValidationConfig().squeeze_force
 
 
 @pytest.mark.parametrize("payload, message", [
@@ -195,6 +252,15 @@ def test_cli_bad_model_kp_is_one_line_error(tmp_path, capsys, value):
     assert main([str(path), "--model-kp", value]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "--model-kp" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("flag, value", [("--squeeze-force", "0"), ("--squeeze-force", "nan"),
+                                         ("--squeeze-friction", "-0.5")])
+def test_cli_bad_squeeze_setting_is_one_line_error(tmp_path, capsys, flag, value):
+    path = _result_json(tmp_path / "r.json", pinch())
+    assert main([str(path), "--squeeze", "balanced", flag, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and flag[2:].replace("-", "_") in err and "\n" not in err
 
 
 def test_cli_subprocess_no_traceback(tmp_path):

@@ -412,6 +412,12 @@ def test_tendon_actuator_target_is_the_tendon_length(tmp_path):
     d = P.posed_data(m, hand, ALLEGRO_CLOSED)
     a = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "ff_tendon")
     assert d.ctrl[a] == pytest.approx(ALLEGRO_CLOSED[0, 2] + 0.5 * ALLEGRO_CLOSED[0, 3])
+    # the balanced squeeze's servo stiffness of the first finger: its four joint servos
+    # (kp 1) plus the tendon servo's kp c c^T over the two joints it spans
+    stiffness = P._finger_stiffness(m, P._scene_index(m, P.hand_desc(hand)), 0)
+    tendon = np.zeros((4, 4))
+    tendon[2:, 2:] = np.outer([1.0, 0.5], [1.0, 0.5])
+    np.testing.assert_allclose(stiffness, np.eye(4) + tendon)
 
 
 def test_model_kp_sets_every_position_servo_and_nothing_else(tmp_path):
@@ -553,6 +559,11 @@ def test_builtin_hand_read_as_a_model_agrees_with_the_mjcf_text_path(tmp_path):
                     fingertip_names=tuple(f"f{i}_tip" for i in range(3)))
     as_model = hand._replace(info=info)
     box = Box(**BOX)
+    balanced = P.ValidationConfig(squeeze="balanced")
+    a, b = P.validate_grasp(hand, box, pinch(), balanced), P.validate_grasp(as_model, box,
+                                                                            pinch(), balanced)
+    assert a.squeeze_kind == b.squeeze_kind == "balanced" and a.success and b.success
+    np.testing.assert_allclose(b.squeeze_targets, a.squeeze_targets, atol=1e-3)
     for q, holds in ((pinch(), True), (OPEN, False)):
         a, b = P.validate_grasp(hand, box, q), P.validate_grasp(as_model, box, q)
         assert a.success == b.success == holds
