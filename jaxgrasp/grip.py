@@ -3,11 +3,10 @@
 A hold test's squeeze commands each finger's position servos past the grasp; where the finger
 is blocked by the object it presses with ``stiffness * (target - angle)``. Pushing every
 fingertip a fixed depth towards the object gives forces set by each finger's posture, which
-rarely balance: the object slides or turns before any test force acts. The squeeze here is the
-one grasp-synthesis methods such as BODex pair with their grasps: choose contact forces that
-balance (zero net force and torque on the object), lie well inside the friction cones and
-press every contact; then set each finger's targets so that its servos apply them
-(``K Δq = Jᵀ f``).
+rarely balance: the object slides or turns before any test force acts. Here the contact forces
+come first: forces that balance (zero net force and torque on the object), lie well inside
+the friction cones and press every contact; then each finger's targets are set so that its
+servos apply them (``K Δq = Jᵀ f``).
 
 Pure numpy/scipy (no JAX): it runs in the hold test's worker processes.
 """
