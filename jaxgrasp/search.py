@@ -362,33 +362,33 @@ def run_chunks_archived(search: GraspSearch, key: jax.Array, chunk: int, k: int,
     ``ARCHIVE_PER_CANDIDATE * k``) where :func:`archive_due`, so the archive, like the search,
     is the same for any ``chunk``; with ``k = 0`` the calls run ``chunk`` generations and the
     archive stays as given."""
-    if not k:
-        for state, history in run_chunks(search, key, chunk, restarts=restarts,  # noqa: B020
-                                         state=state, executor=executor):
-            yield state, history, archive
-        return
-    # Pipelined: a due state's members (and their contact layouts) are computed on the device
-    # right after its call and before the next call is dispatched, so the host merges them
-    # into the archive while the device runs the next generations.
-    step, total = math.gcd(chunk, every), search.generations
+    # Pipelined: the next call is dispatched before a state is handed out, and a due state's
+    # members (and their contact layouts) are computed on the device right before it, so the
+    # host merges them into the archive while the device runs the next generations.
+    step, total = (math.gcd(chunk, every) if k else chunk), search.generations
     start, advance = _chunk_programs(search, key, step, restarts, state, executor)
     history, fresh = None, state is None  # a given state was merged before it was kept
     if fresh:
         state = start()
     done = int(np.max(state.generation))
-    due = search.members(state) if fresh and archive_due(done, total, every) else None
+    due = search.members(state) if k and fresh and archive_due(done, total, every) else None
     while True:
-        n = min(step, total - done)
-        result = advance(state, n) if n > 0 else None  # dispatched, not waited for
+        n, stop = min(step, total - done), None
+        try:
+            result = advance(state, n) if n > 0 else None  # dispatched, not waited for
+        except KeyboardInterrupt as e:  # the state already finished is still handed out
+            result, stop = None, e
         if due is not None:
             archive = archive_state(search, archive, state, ARCHIVE_PER_CANDIDATE * k,
                                     min_distance, members=jax.device_get(due))
         if fresh or history is not None:
             yield jax.block_until_ready(state), history, archive
+        if stop is not None:
+            raise stop
         if result is None:
             return
         state, history, done = result.state, result.history, done + n
-        due = search.members(state) if archive_due(done, total, every) else None
+        due = search.members(state) if k and archive_due(done, total, every) else None
 
 
 # -- runs in chunks ----------------------------------------------------------------------------
@@ -400,7 +400,10 @@ def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int
     ``(state, history)`` after each (``history`` of the chunk, ``[n]`` or ``[K, n]``
     leaves), and ``(state, None)`` first after the initialisation; the results do not
     depend on ``chunk``. Between two chunks the caller may stop (checkpoints, Ctrl-C) and
-    later continue from a yielded ``state``.
+    later continue from a yielded ``state``; the next chunk is dispatched before a state is
+    yielded, so the device computes it while the caller works (:func:`run_chunks_archived`
+    with no archive). A ``KeyboardInterrupt`` while dispatching comes after the finished
+    state is yielded.
 
     ``restarts`` K > 1: the searches of :func:`restart_keys` ``(key, K)`` advance together
     (:func:`run_restarts`). ``state``: a state to continue (batched for K > 1).
@@ -408,17 +411,9 @@ def run_chunks(search: GraspSearch, key: jax.Array, chunk: int, *, restarts: int
     compile ahead of time in its threads from the first ``next()`` on, side by side (XLA
     compiles with Python's GIL released); default: each when first needed.
     """
-    total = search.generations
-    start, advance = _chunk_programs(search, key, chunk, restarts, state, executor)
-    if state is None:
-        state = start()
-        yield state, None
-    done = int(np.max(state.generation))
-    while done < total:
-        result = advance(state, min(chunk, total - done))
-        state = jax.block_until_ready(result.state)
-        done = int(np.max(state.generation))
-        yield state, result.history
+    for state, history, _ in run_chunks_archived(  # noqa: B020
+            search, key, chunk, 0, restarts=restarts, state=state, executor=executor):
+        yield state, history
 
 
 def _shapes(tree) -> tuple:

@@ -304,6 +304,51 @@ def test_archive_resumed_from_a_checkpoint_is_the_uninterrupted_one(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("k", [0, 3])
+def test_an_interrupt_while_dispatching_comes_after_the_finished_state(monkeypatch, k):
+    """A ``KeyboardInterrupt`` raised while the third call is dispatched: the state the
+    second call finished (and, with an archive, that archive after merging it) is still
+    handed out, then the interrupt is raised; so a checkpoint of what was handed out loses
+    no finished call."""
+    import jax
+
+    from jaxgrasp import GraspProblem
+    from jaxgrasp import search as search_module
+    from jaxgrasp.objects import Box
+    from jaxgrasp.search import run_chunks_archived
+
+    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
+        population_size=16, generations=30)
+    key = jax.random.key(5)
+    whole = list(run_chunks_archived(search, key, 10, k, every=5))
+    programs = search_module._chunk_programs
+
+    def flaky(*args, **kw):
+        start, advance = programs(*args, **kw)
+        calls = {"n": 0}
+
+        def interrupted(state, n):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt
+            return advance(state, n)
+        return start, interrupted
+
+    monkeypatch.setattr(search_module, "_chunk_programs", flaky)
+    got = []
+    with pytest.raises(KeyboardInterrupt):
+        for item in run_chunks_archived(search, key, 10, k, every=5):
+            got.append(item)
+    assert len(got) == 3  # the initial state and the two finished calls
+    step = 5 if k else 10
+    assert [int(s.generation) for s, _, _ in got] == [0, step, 2 * step]
+    state, _, archive = got[-1]
+    np.testing.assert_array_equal(state.population, whole[2][0].population)
+    if k:
+        for a, b in zip(archive, whole[2][2], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_a_second_seed_reuses_the_compiled_programs():
     """``run_archived`` twice on one search with two keys: the second run compiles nothing
     (the search keeps its chunk programs) and equals the run of a freshly built search."""
