@@ -91,6 +91,10 @@ class ValidationConfig:
 
     timestep: float = 0.004                 # s
     impratio: float = 10.0
+    # the constraint solver: MuJoCo's defaults, also for a model file that sets others
+    solver_iterations: int = 100
+    ls_iterations: int = 50
+    solver_tolerance: float = 1e-8
     friction: tuple[float, float] = (0.6, 0.02)   # sliding, torsional (condim 4)
     object_mass: float = 0.1                # kg
     # "stiff hand contacts": solref time constant 2*timestep (the smallest MuJoCo accepts
@@ -263,7 +267,8 @@ def hand_mjcf(hand, box=None, *, q=None, free_object: bool = True,
     a(f'<mujoco model="{name}">')
     a('  <compiler angle="radian" autolimits="true"/>')
     a(f'  <option timestep="{cfg.timestep}" integrator="implicitfast" gravity="0 0 0" '
-      f'cone="elliptic" impratio="{cfg.impratio}"/>')
+      f'cone="elliptic" impratio="{cfg.impratio}" iterations="{cfg.solver_iterations}" '
+      f'ls_iterations="{cfg.ls_iterations}" tolerance="{cfg.solver_tolerance}"/>')
     a('  <default>')
     a(f'    <geom condim="4" friction="{sl} {st} 0.0001" solref="{_f(cfg.solref)}" '
       f'solimp="{_f(cfg.solimp)}" contype="1" conaffinity="1" density="1000"/>')
@@ -895,9 +900,9 @@ def scene_spec(desc: HandDesc, obj_rec: dict | None = None, angles: dict | None 
                ) -> mujoco.MjSpec:
     """The hold test's scene as an ``MjSpec``: the hand's model with the free joints at and
     above its root body removed, the protocol's options (timestep, no gravity, implicitfast,
-    elliptic cone, impratio) and, with ``obj_rec`` (:func:`_object_record`), the object
-    placed at the hand root body's world pose (joints at ``angles``, others at ``qpos0``)
-    composed with its pose in the hand frame."""
+    elliptic cone, impratio, the solver's iterations and tolerance) and, with ``obj_rec``
+    (:func:`_object_record`), the object placed at the hand root body's world pose (joints
+    at ``angles``, others at ``qpos0``) composed with its pose in the hand frame."""
     cfg = config or ValidationConfig()
     spec = _spec(desc)
     _fix_root(spec, desc.root_body)
@@ -908,6 +913,11 @@ def scene_spec(desc: HandDesc, obj_rec: dict | None = None, angles: dict | None 
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = cfg.impratio
+    # MuJoCo's own solver defaults, whatever the model file sets (a model tuned for MJX may
+    # ask for a single solver iteration, which leaves stiff contacts unresolved)
+    spec.option.iterations = cfg.solver_iterations
+    spec.option.ls_iterations = cfg.ls_iterations
+    spec.option.tolerance = cfg.solver_tolerance
     if obj_rec is None:
         return spec
     model = spec.compile()

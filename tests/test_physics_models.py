@@ -575,6 +575,27 @@ def test_builtin_hand_read_as_a_model_agrees_with_the_mjcf_text_path(tmp_path):
             np.testing.assert_allclose(b.squeeze_targets, a.squeeze_targets, atol=0.05)
 
 
+def test_the_scene_takes_the_protocols_solver_whatever_the_model_sets(tmp_path):
+    """A model file tuned for MJX (one solver iteration, as mujoco-mjx's Shadow hand sets)
+    is simulated with the protocol's solver: MuJoCo's defaults, as the built-in hand's text."""
+    hand = salisbury_hand()
+    text = P.hand_mjcf(hand, None)
+    assert 'iterations="100"' in text
+    path = tmp_path / "one_iteration.xml"
+    path.write_text(text.replace('iterations="100" ls_iterations="50"',
+                                 'iterations="1" ls_iterations="4"'))
+    assert mujoco.MjModel.from_xml_path(str(path)).opt.iterations == 1
+    info = HandInfo(name="one-iteration", model_path=str(path), root_body="hand",
+                    joint_names=tuple(tuple(f"f{i}_j{j}" for j in range(3)) for i in range(3)),
+                    fingertip_names=tuple(f"f{i}_tip" for i in range(3)))
+    model = P.scene_spec(P.hand_desc(hand._replace(info=info))).compile()
+    default = mujoco.MjModel.from_xml_string("<mujoco/>").opt
+    cfg = P.ValidationConfig()
+    assert model.opt.iterations == cfg.solver_iterations == default.iterations
+    assert model.opt.ls_iterations == cfg.ls_iterations == default.ls_iterations
+    assert model.opt.tolerance == cfg.solver_tolerance == default.tolerance
+
+
 @needs_allegro
 def test_a_free_joint_at_the_root_is_removed(tmp_path):
     spec = mujoco.MjSpec.from_file(str(ALLEGRO))
