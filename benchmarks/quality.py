@@ -20,7 +20,8 @@ evaluates each search's best grasp:
   fingertip contacts of :func:`jaxgrasp.metrics.grasp_contacts` (touching fingertips, the
   box centre as reference, torque scale = the box half-diagonal);
 * physics: the MuJoCo hold test (:func:`jaxgrasp.physics.validate_many`, default
-  :class:`~jaxgrasp.physics.ValidationConfig`), all grasps of an objective in one pool call.
+  :class:`~jaxgrasp.physics.ValidationConfig`; ``--squeeze balanced``: the balanced squeeze),
+  all grasps of an objective in one pool call.
 
 Hands: ``--hand`` (default the Salisbury hand) searches every case with that hand; any other
 hand keeps each box's size and orientation and places it where the hand reaches
@@ -462,8 +463,11 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     # the hold test of every restart's best grasp (k = 1: the grasps themselves), for the
     # "pick physics" selection of jaxgrasp.run --pick physics
     t = time.perf_counter()
+    from jaxgrasp.physics import ValidationConfig
+
+    base = ValidationConfig(squeeze=settings.get("squeeze", "depth"))
     phys_all = validate_many([(problem.hand, b, q) for b, qs in zip(all_boxes, restart_genomes)
-                              for q in qs], processes=settings["processes"])
+                              for q in qs], processes=settings["processes"], config=base)
     phys_wall = time.perf_counter() - t
     log(f"[{objective}] physics: {len(phys_all)} hold tests in {phys_wall:.1f} s "
         f"({settings['processes']} processes)")
@@ -471,9 +475,6 @@ def run_objective(objective: str, cases: list[dict], settings: dict, log) -> dic
     phys = [p[w] for p, w in zip(phys_all, winners)]
     robust = {}
     if settings.get("robustness"):  # the same grasps at other squeezes and a lower friction
-        from jaxgrasp.physics import ValidationConfig
-
-        base = ValidationConfig()
         for name, cfg in robustness_configs(base).items():
             t = time.perf_counter()
             jobs = [(problem.hand, b, q) for b, q in zip(all_boxes, genomes)]
@@ -601,6 +602,8 @@ def parser() -> argparse.ArgumentParser:
                    "the same run_batch call (default 1)")
     p.add_argument("--batch", choices=("all", "case"), default="all",
                    help="'all': one run_batch call per objective (default); 'case': one per case")
+    p.add_argument("--squeeze", choices=("depth", "balanced"), default="depth",
+                   help="the hold test's squeeze (default depth; docs/physics.md)")
     p.add_argument("--robustness", action="store_true",
                    help="also hold-test every grasp at 0.5x and 1.5x the squeeze depth and at "
                    "friction 0.4, and report the simulated penetration")
@@ -616,7 +619,7 @@ def _settings(args) -> dict:
     base = QUICK if args.quick else FULL
     s = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in base.items()}
     s.update(processes=max(1, args.processes), batch=args.batch, box_seed=args.box_seed,
-             hand=args.hand, robustness=bool(args.robustness),
+             hand=args.hand, robustness=bool(args.robustness), squeeze=args.squeeze,
              restarts=args.restarts,
              quick=bool(args.quick), max_penetration=args.max_penetration,
              sphere_radius=args.sphere_radius)
@@ -727,12 +730,14 @@ def main(argv=None) -> int:
 def result_settings(objectives: list[str], settings: dict) -> list[str]:
     """The setting part of the default result file's name: the hand unless it is the Salisbury
     hand, the objectives unless they are the default ones, ``r<K>`` for ``K > 1`` restarts,
-    ``quick`` for ``--quick``."""
+    ``squeeze-balanced`` for ``--squeeze balanced``, ``quick`` for ``--quick``."""
     hand = os.path.splitext(os.path.basename(settings.get("hand", "salisbury")))[0]
     out = [] if hand == "salisbury" else [hand]
     out += [] if tuple(objectives) == DEFAULT_OBJECTIVES else list(objectives)
     if settings["restarts"] > 1:
         out.append(f"r{settings['restarts']}")
+    if settings.get("squeeze", "depth") != "depth":
+        out.append(f"squeeze-{settings['squeeze']}")
     if settings["quick"]:
         out.append("quick")
     return out

@@ -59,7 +59,8 @@ def test_quick_run_json(tmp_path, capsys):
     out = tmp_path / "q.json"
     rc = quality.main(["--quick", "--restarts", "2", "--seeds", "2", "--random-boxes", "1",
                        "--generations", "10", "--population", "16", "--processes", "1",
-                       "--objectives", "paper", "--presets", "small", "--json", str(out)])
+                       "--objectives", "paper", "--presets", "small", "--squeeze", "balanced",
+                       "--json", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "restarts 2" in printed.splitlines()[0]
@@ -69,7 +70,7 @@ def test_quick_run_json(tmp_path, capsys):
                 "target", "summary", "grasps", "runs", "table_markdown"):
         assert key in doc
     assert doc["settings"]["generations"] == 10 and doc["settings"]["population"] == 16
-    assert doc["settings"]["restarts"] == 2
+    assert doc["settings"]["restarts"] == 2 and doc["settings"]["squeeze"] == "balanced"
     assert [c["name"] for c in doc["cases"]] == ["small", "random-00"]
     assert doc["machine"]["cpu_count"] and doc["versions"]["jax"]
     call = doc["runs"]["paper"]["calls"][0]
@@ -86,6 +87,7 @@ def test_quick_run_json(tmp_path, capsys):
         assert set(g["physics"]["directions"]) and "passed" in next(
             iter(g["physics"]["directions"].values()))
         assert g["physics"]["success"] == g["physics_success"]
+        assert g["physics"]["squeeze_kind"] in ("depth", "balanced")
         fits = g["restart_search_fitness"]
         assert len(fits) == 2 and g["restart"] in (0, 1)
         assert g["search_fitness"] == fits[g["restart"]]
@@ -101,6 +103,8 @@ def test_default_result_file_names():
     assert quality.result_settings(["hold"], s) == ["hold"]
     assert quality.result_settings(["hold"], dict(restarts=4, quick=True)) == [
         "hold", "r4", "quick"]
+    assert quality.result_settings([], dict(restarts=1, quick=False, squeeze="balanced")) == [
+        "squeeze-balanced"]
 
 
 def test_bad_arguments():
