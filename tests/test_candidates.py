@@ -238,19 +238,27 @@ def test_contact_layout_against_float64():
     assert search.contact_layouts(flat[:0]).shape == (0, 4 * layouts.shape[1])
 
 
+def _archive_search():
+    """The archive tests' search, built anew each time: the same problem and schedule (25
+    generations), so the three tests' chunk programs (calls of 5 generations) are the same
+    programs, compiled once (the test run's persistent XLA cache) instead of once a test."""
+    from jaxgrasp import GraspProblem
+    from jaxgrasp.objects import Box
+
+    return GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
+        population_size=16, generations=25)
+
+
 def test_archive_merges_every_few_generations_whatever_the_chunk(monkeypatch):
     """``run_archived`` merges the population at generation 0, every ``every`` generations and
     at the end (``archive_due``), and gives the same archive and final state for any chunk."""
     import jax
 
-    from jaxgrasp import GraspProblem
     from jaxgrasp import search as search_mod
-    from jaxgrasp.objects import Box
     from jaxgrasp.search import archive_due, run_archived
 
     assert [g for g in range(26) if archive_due(g, 25, every=10)] == [0, 10, 20, 25]
-    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
-        population_size=16, generations=25)
+    search = _archive_search()
     merged = []
     real = search_mod.archive_state
 
@@ -279,15 +287,12 @@ def test_archive_resumed_from_a_checkpoint_is_the_uninterrupted_one(tmp_path):
 
     import jax
 
-    from jaxgrasp import GraspProblem
     from jaxgrasp.config import resolve
     from jaxgrasp.evolve import load_state
-    from jaxgrasp.objects import Box
     from jaxgrasp.outputs import load_archive, save_checkpoint
     from jaxgrasp.search import run_chunks_archived
 
-    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
-        population_size=16, generations=30)
+    search = _archive_search()  # 25 generations, calls of gcd(10, 5) = 5
     key = jax.random.key(5)
     whole = list(run_chunks_archived(search, key, 10, 3, every=5))[-1]
     state, _, archive = list(itertools.islice(run_chunks_archived(search, key, 10, 3, every=5),
@@ -297,7 +302,7 @@ def test_archive_resumed_from_a_checkpoint_is_the_uninterrupted_one(tmp_path):
     kept = load_archive(str(tmp_path))
     resumed = list(run_chunks_archived(search, key, 10, 3, state=load_state(
         str(tmp_path / "checkpoint.npz")), archive=kept, every=5))
-    assert [int(s.generation) for s, _, _ in resumed] == [15, 20, 25, 30]
+    assert [int(s.generation) for s, _, _ in resumed] == [15, 20, 25]
     final_state, _, final_archive = resumed[-1]
     np.testing.assert_array_equal(final_state.population, whole[0].population)
     for a, b in zip(final_archive, whole[2], strict=True):
@@ -355,23 +360,20 @@ def test_a_second_seed_reuses_the_compiled_programs():
     import jax
     import jax.monitoring
 
-    from jaxgrasp import GraspProblem
-    from jaxgrasp.objects import Box
     from jaxgrasp.search import run_archived
 
-    make = lambda: GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(  # noqa: E731
-        population_size=16, generations=20)
+    make = _archive_search
     search = make()
-    run_archived(search, jax.random.key(0), 10, 3)
+    run_archived(search, jax.random.key(0), 5, 3)
     compiled = []  # JAX's tracing, lowering and compiling events
     listen = lambda event, *_, **__: compiled.append(event)  # noqa: E731
     jax.monitoring.register_event_time_span_listener(listen)
     try:
-        state, archive = run_archived(search, jax.random.key(1), 10, 3)
+        state, archive = run_archived(search, jax.random.key(1), 5, 3)
     finally:
         jax.monitoring.unregister_event_time_span_listener(listen)
     assert not [e for e in compiled if e.startswith("/jax/core/compile/")], compiled
-    fresh_state, fresh_archive = run_archived(make(), jax.random.key(1), 10, 3)
+    fresh_state, fresh_archive = run_archived(make(), jax.random.key(1), 5, 3)
     np.testing.assert_array_equal(state.population, fresh_state.population)
     for a, b in zip(archive, fresh_archive, strict=True):
         np.testing.assert_array_equal(a, b)

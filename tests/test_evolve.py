@@ -149,8 +149,9 @@ def test_config_is_immutable_and_new_config_retraces():
 
 
 def test_reproducible_bit_for_bit(search):
-    a = search.run(jax.random.key(7), 100)
-    b = search.run(jax.random.key(7), 100)
+    # 50 generations: the program test_vmap_over_keys_equals_separate_runs compiled
+    a = search.run(jax.random.key(7), 50)
+    b = search.run(jax.random.key(7), 50)
     assert tree_equal(a, b)
 
 
@@ -303,20 +304,21 @@ def test_ask_tell_without_fitness():
 
 def test_chunked_run_equals_single_run(search, tmp_path):
     key = jax.random.key(11)
-    whole = search.run(key, 60)
-    part = search.run(key, 25)
+    # 50 = 20 + 30 generations: the fixture's search compiles 50 and 20 for other tests too
+    whole = search.run(key, 50)
+    part = search.run(key, 20)
     path = tmp_path / "state.npz"
     save_state(path, part.state)
-    resumed = search.run(key, 35, state=load_state(path))
+    resumed = search.run(key, 30, state=load_state(path))
     assert tree_equal(resumed.state, whole.state)
     np.testing.assert_array_equal(
         np.concatenate([part.history.best, resumed.history.best]), whole.history.best)
     assert not os.path.exists(str(path) + ".tmp")
     # compiled ahead of time from shapes alone, in other threads: run's programs
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        fresh = pool.submit(search.compile_run, key, 25)
-        rest = pool.submit(search.compile_run, key, 35,
-                           state=jax.eval_shape(lambda: search.run(key, 25).state))
+        fresh = pool.submit(search.compile_run, key, 20)
+        rest = pool.submit(search.compile_run, key, 30,
+                           state=jax.eval_shape(lambda: search.run(key, 20).state))
         ahead = fresh.result()(key, None)
         assert tree_equal(ahead.state, part.state)
         assert tree_equal(rest.result()(key, ahead.state).state, whole.state)
@@ -400,8 +402,9 @@ def test_run_batch_chunks_match_vmap(search, chunk):
     with chunk 4 is padded to 8 and trimmed."""
     keys = jax.random.split(jax.random.key(2), 6)
     targets = jnp.stack([TARGET * (i / 6) for i in range(6)])
-    chunked = run_batch(search, keys, targets, num_generations=15, chunk_size=chunk)
-    plain = jax.vmap(lambda k, t: search.run(k, 15, t))(keys, targets)
+    # 20 generations: chunk None is the per-problem program of test_run_batch_matches_vmap
+    chunked = run_batch(search, keys, targets, num_generations=20, chunk_size=chunk)
+    plain = jax.vmap(lambda k, t: search.run(k, 20, t))(keys, targets)
     assert chunked.best_genome.shape == (6, 3, 3)
     # another compiled program: XLA may contract the mutation arithmetic differently, so
     # genes agree to float32 rounding rather than bit for bit
@@ -595,9 +598,9 @@ def test_run_equals_steps_with_fold_in(search):
     key = jax.random.key(12)
     k_init, k_gen = jax.random.split(key)
     state = search.init(k_init)
-    for g in range(5):
+    for g in range(3):  # 3 generations: the program test_jit_equals_eager compiled
         state = search.step(jax.random.fold_in(k_gen, g), state)
-    run = search.run(key, 5).state
+    run = search.run(key, 3).state
     # same genomes bit for bit; XLA may compile the fitness' sum differently inside the loop
     for name in ("population", "feasible", "best_genome", "generation", "evaluations"):
         np.testing.assert_array_equal(getattr(run, name), getattr(state, name))

@@ -18,7 +18,10 @@ from jaxgrasp.config import build, default_cache_dir, use_compilation_cache
 from jaxgrasp.evolve import GeneticSearch
 from jaxgrasp.search import restart_keys, restart_ranking, restart_state
 
-SMALL = ["--population", "40", "--generations", "40", "--chunk", "20", "--no-progress"]
+# The settings of every CLI search here (the restarts ones included, TINY below): runs of one
+# problem and schedule compile the same programs, which the test run's persistent XLA cache
+# then holds, so most runs here compile nothing.
+SMALL = ["--population", "16", "--generations", "10", "--chunk", "5", "--no-progress"]
 
 
 def run_cli(args, capsys):
@@ -65,10 +68,10 @@ def test_outputs_are_complete(small_run):
     assert r["object"]["type"] == "box" and np.asarray(r["object"]["rotation"]).shape == (3, 3)
     total = sum(r["weights"].get(k, 0.0) * v for k, v in r["components"].items())
     assert r["fitness"] == pytest.approx(total, rel=1e-5, abs=1e-5)
-    assert r["population"] == 40 and r["generations"] == 40 and r["seed"] == 0
+    assert r["population"] == 16 and r["generations"] == 10 and r["seed"] == 0
     with open(small_run / "history.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 40 and set(rows[0]) == {"generation", "best", "mean",
+    assert len(rows) == 10 and set(rows[0]) == {"generation", "best", "mean",
                                                 "feasible_fraction"}
     best = [float(row["best"]) for row in rows]
     assert best == sorted(best) and best[-1] == pytest.approx(r["fitness"], rel=1e-5)
@@ -98,7 +101,7 @@ def test_the_library_search_is_the_clis(small_run):
 
     problem = jaxgrasp.GraspProblem(
         jaxgrasp.salisbury_hand(), jaxgrasp.Box(size=(1.0, 1.0, 6.0), position=(0.0, 0.0, 3.75)))
-    result = problem.search(population_size=40, generations=40).run(jax.random.key(0), 40)
+    result = problem.search(population_size=16, generations=10).run(jax.random.key(0), 10)
     report = problem.report(result.best_genome)
     r = result_of(small_run)
     for key in ("joint_angles", "distal_directions", "fitness", "components",
@@ -109,7 +112,7 @@ def test_the_library_search_is_the_clis(small_run):
 
 
 def test_same_seed_same_angles_and_chunking_does_not_matter(tmp_path, small_run):
-    """Neither the chunk (7: a remainder of 5) nor compiling the programs one after another
+    """Neither the chunk (7: a remainder of 3) nor compiling the programs one after another
     instead of side by side in threads changes the result."""
     out = tmp_path / "again"
     assert cli.main([*SMALL, "--chunk", "7", "--compile-threads", "0", "--out", str(out),
@@ -230,9 +233,9 @@ def test_interrupt_leaves_checkpoint_and_resume_equals_uninterrupted(tmp_path, m
     assert code == 0
     resumed, whole = result_of(out), result_of(small_run)
     assert resumed["joint_angles"] == whole["joint_angles"]
-    assert resumed["generations"] == 40
+    assert resumed["generations"] == 10
     with open(out / "history.csv") as f:
-        assert len(list(csv.DictReader(f))) == 40
+        assert len(list(csv.DictReader(f))) == 10
 
 
 def test_interrupt_during_the_initialisation(tmp_path, monkeypatch, capsys):
@@ -274,8 +277,8 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     proc = subprocess.Popen(
         # SMALL's population and chunk (its loop still compiles anew: the mutation schedule
         # depends on the 1e6 generations)
-        [sys.executable, "-m", "jaxgrasp.run", "--population", "40", "--generations",
-         "1000000", "--chunk", "20", "--no-plots", "--out", str(out)],
+        [sys.executable, "-m", "jaxgrasp.run", "--population", "16", "--generations",
+         "1000000", "--chunk", "5", "--no-plots", "--out", str(out)],
         stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
         # as from a terminal: a pytest-xdist worker ignores SIGINT, and a child inherits that
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
@@ -291,7 +294,7 @@ def test_ctrl_c_in_a_real_process(tmp_path):
 
 
 # -- restarts: the best of K independent searches --------------------------------------------
-TINY = ["--population", "16", "--generations", "10", "--chunk", "5", "--no-progress"]
+TINY = SMALL
 K = 3
 
 
