@@ -495,12 +495,12 @@ def test_run_config_round_trip_and_the_search_table(tmp_path):
                     "crossover_groups = 2\nmutation = 'uniform'\nmutation_rate = 0.2\n"
                     "mutation_scale = 0.2\nmutation_scale_final = 0.02\nbounds = 'clip'\n"
                     "chunk = 5\nrestarts = 2\npick = 'physics'\ncandidates = 4\n"
-                    "candidate_distance = 0.3\n")
+                    "candidate_distance = 0.3\nsqueeze = 'balanced'\n")
     cfg = resolve(toml=load_toml(path))
     assert cfg.search.population_size == 30 and cfg.search.num_elites == 3
     assert cfg.search.crossover == "uniform" and cfg.search.bounds == "clip"
     assert (cfg.generations, cfg.seed, cfg.chunk, cfg.restarts, cfg.pick, cfg.candidates,
-            cfg.candidate_distance) == (12, 4, 5, 2, "physics", 4, 0.3)
+            cfg.candidate_distance, cfg.squeeze) == (12, 4, 5, 2, "physics", 4, 0.3, "balanced")
     table = cfg.search_table()
     assert tuple(table) == SEARCH_KEYS and table["population"] == 30
     assert table["mutation_scale_final"] == 0.02
