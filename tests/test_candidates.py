@@ -317,15 +317,12 @@ def test_an_interrupt_while_dispatching_comes_after_the_finished_state(monkeypat
     no finished call."""
     import jax
 
-    from jaxgrasp import GraspProblem
     from jaxgrasp import search as search_module
-    from jaxgrasp.objects import Box
     from jaxgrasp.search import run_chunks_archived
 
-    search = GraspProblem(obj=Box([1.0, 1.0, 3.0], position=[0.0, 0.0, 3.75])).search(
-        population_size=16, generations=30)
+    search = _archive_search()  # 25 generations, calls of 5 (the other archive tests' programs)
     key = jax.random.key(5)
-    whole = list(run_chunks_archived(search, key, 10, k, every=5))
+    whole = list(run_chunks_archived(search, key, 5, k, every=5))
     programs = search_module._chunk_programs
 
     def flaky(*args, **kw):
@@ -342,11 +339,10 @@ def test_an_interrupt_while_dispatching_comes_after_the_finished_state(monkeypat
     monkeypatch.setattr(search_module, "_chunk_programs", flaky)
     got = []
     with pytest.raises(KeyboardInterrupt):
-        for item in run_chunks_archived(search, key, 10, k, every=5):
+        for item in run_chunks_archived(search, key, 5, k, every=5):
             got.append(item)
     assert len(got) == 3  # the initial state and the two finished calls
-    step = 5 if k else 10
-    assert [int(s.generation) for s, _, _ in got] == [0, step, 2 * step]
+    assert [int(s.generation) for s, _, _ in got] == [0, 5, 10]
     state, _, archive = got[-1]
     np.testing.assert_array_equal(state.population, whole[2][0].population)
     if k:
