@@ -221,6 +221,8 @@ def format_table(rows: list[list[str]]) -> str:
 
 
 def parser() -> argparse.ArgumentParser:
+    from jaxgrasp.config import SQUEEZES
+
     p = argparse.ArgumentParser(prog="python -m benchmarks.candidates",
                                 description="Hold rate of the grasp jaxgrasp.run --candidates K "
                                 "reports, and distinct holding candidates per search.")
@@ -237,7 +239,7 @@ def parser() -> argparse.ArgumentParser:
                    help="the hold test's fingertip back-off before closing, in (default 0.25)")
     p.add_argument("--friction", type=float, default=None, metavar="MU",
                    help="the hold test's sliding friction (default 0.6)")
-    p.add_argument("--squeeze", choices=("depth", "balanced"), default=None,
+    p.add_argument("--squeeze", choices=SQUEEZES, default=None,
                    help="the hold test's squeeze (default depth; docs/physics.md)")
     p.add_argument("--squeeze-force", type=float, default=None, metavar="N",
                    help="the balanced squeeze's total normal force, N (default 10)")

@@ -569,6 +569,8 @@ def run_cases(objective: str, cases: list[dict], settings: dict, log) -> dict:
 
 # --------------------------------------------------------------------------- CLI
 def parser() -> argparse.ArgumentParser:
+    from jaxgrasp.config import SQUEEZES
+
     p = argparse.ArgumentParser(prog="python -m benchmarks.quality",
                                 description="Force closure, Q1 and physics success of the best "
                                 "grasps over many seeds, presets and random boxes.")
@@ -602,7 +604,7 @@ def parser() -> argparse.ArgumentParser:
                    "the same run_batch call (default 1)")
     p.add_argument("--batch", choices=("all", "case"), default="all",
                    help="'all': one run_batch call per objective (default); 'case': one per case")
-    p.add_argument("--squeeze", choices=("depth", "balanced"), default="depth",
+    p.add_argument("--squeeze", choices=SQUEEZES, default="depth",
                    help="the hold test's squeeze (default depth; docs/physics.md)")
     p.add_argument("--robustness", action="store_true",
                    help="also hold-test every grasp at 0.5x and 1.5x the squeeze depth and at "

@@ -62,6 +62,8 @@ SEARCH_KEYS = ("population", "generations", "seed", "num_elites", "tournament_si
                "candidates", "candidate_distance", "squeeze")
 _GA_KEYS = ("num_elites", "tournament_size", "crossover", "crossover_rate", "crossover_groups",
             "mutation", "mutation_rate", "mutation_scale", "bounds")
+#: The hold test's squeezes (``physics.SQUEEZES``, here without importing mujoco).
+SQUEEZES = ("depth", "balanced")
 _RUN_KEYS = ("generations", "seed", "mutation_scale_final", "chunk", "restarts", "pick",
              "candidates", "candidate_distance", "squeeze")
 
@@ -483,7 +485,7 @@ def validate(cfg: RunConfig, valid_weights=None) -> RunConfig:
         candidate_distance=_number("candidate_distance", cfg.candidate_distance,
                                    positive=True),
         pick=_choice("pick", cfg.pick, ["fitness", "physics"]),
-        squeeze=_choice("squeeze", cfg.squeeze, ["depth", "balanced"]))
+        squeeze=_choice("squeeze", cfg.squeeze, list(SQUEEZES)))
     if run["pick"] == "physics" and run["restarts"] == 1:
         raise ConfigError("pick = physics chooses among restarts: set restarts to 2 or more")
     weights = None

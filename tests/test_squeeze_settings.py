@@ -18,7 +18,8 @@ def test_squeeze_setting_resolves_and_is_written_only_when_not_the_default(tmp_p
     cfg = config.resolve(toml=config.load_toml(toml))
     assert cfg.squeeze == "balanced" and cfg.search_table()["squeeze"] == "balanced"
     assert config.RunConfig.from_dict(cfg.to_dict()) == cfg
-    pytest.importorskip("mujoco")
+    physics = pytest.importorskip("jaxgrasp.physics")
+    assert config.SQUEEZES == physics.SQUEEZES
     assert cfg.hold_test().squeeze == "balanced"
     with pytest.raises(ConfigError, match="squeeze"):
         config.resolve(flags={"search": {"squeeze": "hard"}})
