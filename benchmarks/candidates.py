@@ -27,8 +27,8 @@ Per search it records:
   under :data:`PENETRATION_MM` = 1 mm;
 * times: the search (compilation excluded, measured with JAX's monitoring events), the
   compilation (the search's programs and the candidates' report program), and the hold tests
-  (the candidates' reports and their MuJoCo tests); ``held/s`` = holding candidates per
-  second of search plus hold tests.
+  (the candidates' reports and their MuJoCo tests, each also recorded alone: ``report_s``
+  and ``mujoco_s``); ``held/s`` = holding candidates per second of search plus hold tests.
 
 Output: a Markdown table per case and pooled (with 95 % Wilson intervals), and a JSON file of
 every candidate's record (:func:`slim_record`) with the machine, versions and settings,
@@ -92,7 +92,8 @@ def run_case(case: dict, seed: int, settings: dict, pool=None, setup=None) -> di
     import jax
 
     from jaxgrasp.config import candidate_record
-    from jaxgrasp.search import candidate_grasps, run_archived
+    from jaxgrasp.physics import validate_many
+    from jaxgrasp.search import candidate_grasps, hold_jobs, run_archived, set_verdicts
 
     cfg, problem, search = setup or case_setup(case, settings)
     k, dist = settings["candidates"], settings["candidate_distance"]
@@ -104,13 +105,18 @@ def run_case(case: dict, seed: int, settings: dict, pool=None, setup=None) -> di
     physics = physics_config(settings)
     with _CompileTimer() as ct_report:  # the report's program compiles at the first candidate
         t = time.perf_counter()
-        found = candidate_grasps(search, state, k, dist, processes=settings["processes"],
-                                 config=physics, archive=archive, pool=pool)
-        phys = time.perf_counter() - t
+        found = candidate_grasps(search, state, k, dist, validate=False, archive=archive)
+        report = time.perf_counter() - t
+    t = time.perf_counter()
+    set_verdicts(found, validate_many(hold_jobs(problem, found),
+                                      processes=settings["processes"], config=physics,
+                                      pool=pool))
+    mujoco_s = time.perf_counter() - t
     holds = [bool(c.get("holds")) for c in found]
     return dict(case=case["name"], seed=seed, candidates=len(found), **verdicts(holds),
                 search_s=max(wall - ct.total, 0.0), compile_s=ct.total + ct_report.total,
-                physics_s=max(phys - ct_report.total, 0.0),
+                physics_s=max(report - ct_report.total, 0.0) + mujoco_s,
+                report_s=max(report - ct_report.total, 0.0), mujoco_s=mujoco_s,
                 records=[slim_record(candidate_record(problem, c)) for c in found])
 
 
@@ -474,7 +480,8 @@ def main(argv=None) -> int:
                     write(complete=False)
                     print(f"{case['name']} seed {seed}: {r['holding']}/{r['candidates']} hold, "
                           f"search {r['search_s']:.1f} s (+{r['compile_s']:.0f} s compiling), "
-                          f"hold tests {r['physics_s']:.1f} s", file=sys.stderr, flush=True)
+                          f"hold tests {r['physics_s']:.1f} s (reports {r['report_s']:.1f} s, "
+                          f"MuJoCo {r['mujoco_s']:.1f} s)", file=sys.stderr, flush=True)
     except (ConfigError, ValueError) as e:
         print(f"benchmarks.candidates: error: {e}", file=sys.stderr)
         return 2

@@ -29,7 +29,6 @@ stopped (the object in progress is redone).  Exit status: 0, 2 on bad input (one
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
@@ -109,9 +108,10 @@ def object_seed(name: str, seed: int) -> int:
     return (zlib.crc32(name.encode()) + seed) % 2**32
 
 
-def grasp_object(args, name: str, path: str, pool=None) -> dict:
-    """Search, pick and hold-test the grasps of one object (on ``pool``, a
-    :func:`jaxgrasp.physics.validation_pool`, when given); the record of its file."""
+def search_object(args, name: str, path: str) -> tuple:
+    """The search of one object and its candidates, not yet hold-tested:
+    ``(cfg, problem, obj, candidates)`` (:func:`jaxgrasp.search.candidate_grasps` with
+    ``validate=False``)."""
     import jax
 
     from jaxgrasp import config, fitness
@@ -129,14 +129,32 @@ def grasp_object(args, name: str, path: str, pool=None) -> dict:
     state, archive = run_archived(search, jax.random.key(cfg.seed), cfg.chunk, cfg.candidates,
                                   cfg.candidate_distance, cfg.restarts)
     found = candidate_grasps(search, state, cfg.candidates, cfg.candidate_distance,
-                             processes=args.processes, archive=archive, pool=pool,
-                             config=cfg.hold_test())
+                             validate=False, archive=archive)
+    return cfg, problem, obj, found
+
+
+def object_record(name: str, path: str, cfg, problem, obj, found: list[dict]) -> dict:
+    """The record of an object's file from its hold-tested candidates."""
+    from jaxgrasp import config
+
     grasps = [config.candidate_record(problem, c) for c in found]
     return {"object": name, "file": os.path.abspath(path), "hand": problem.hand.info.name,
             "seed": cfg.seed, "wrist": cfg.wrist, "unit": "inch",
             "object_record": obj.geometry().label, "grasps": grasps,
             "candidates": len(grasps), "held": sum(bool(g.get("holds")) for g in grasps),
             "settings": cfg.to_dict()}
+
+
+def grasp_object(args, name: str, path: str, pool=None) -> dict:
+    """Search, pick and hold-test the grasps of one object (on ``pool``, a
+    :func:`jaxgrasp.physics.validation_pool`, when given); the record of its file."""
+    from jaxgrasp.physics import validate_many
+    from jaxgrasp.search import hold_jobs, set_verdicts
+
+    cfg, problem, obj, found = search_object(args, name, path)
+    set_verdicts(found, validate_many(hold_jobs(problem, found), processes=args.processes,
+                                      config=cfg.hold_test(), pool=pool))
+    return object_record(name, path, cfg, problem, obj, found)
 
 
 def _read_times(out: str) -> dict:
@@ -193,16 +211,49 @@ def _task(args: dict, name: str, path: str, pool=None) -> tuple[dict, float]:
 
 
 def _local(args, todo):
-    """The objects in turn, their hold tests on one pool of processes for the whole run."""
+    """The objects in turn, their hold tests on one pool of processes for the whole run.
+    With a pool, an object's hold tests run on it while the next object is searched (the
+    device and the CPU cores work side by side); its seconds run from the start of its
+    search to its verdicts. Ctrl-C during a search still finishes and hands out the object
+    whose tests are running."""
     try:
-        from jaxgrasp.physics import validation_pool
+        from jaxgrasp.physics import validate_async, validation_pool
     except ModuleNotFoundError as e:
         raise ConfigError(f"the hold tests need {e.name}: pip install 'jaxgrasp[physics]'") \
             from None
+    from jaxgrasp.config import default_cache_dir, use_compilation_cache
+    from jaxgrasp.search import hold_jobs, set_verdicts
+
     n = args.processes or os.cpu_count() or 1
-    with validation_pool(n) if n > 1 and todo else contextlib.nullcontext() as pool:
+    if n <= 1 or not todo:
         for name, path in todo:
-            yield name, _task(vars(args), name, path, pool)
+            yield name, _task(vars(args), name, path)
+        return
+    use_compilation_cache(default_cache_dir())
+    with validation_pool(n) as pool:
+        pending = None  # (name, path, t0, cfg, problem, obj, found, verdicts)
+
+        def finish(p):
+            name, path, t0, cfg, problem, obj, found, verdicts = p
+            set_verdicts(found, verdicts.get())
+            return name, (object_record(name, path, cfg, problem, obj, found),
+                          time.perf_counter() - t0)
+
+        try:
+            for name, path in todo:
+                t0 = time.perf_counter()
+                cfg, problem, obj, found = search_object(args, name, path)
+                verdicts = validate_async(hold_jobs(problem, found), pool, cfg.hold_test())
+                if pending is not None:
+                    yield finish(pending)
+                pending = (name, path, t0, cfg, problem, obj, found, verdicts)
+        except KeyboardInterrupt:
+            if pending is not None:  # its tests are running: keep it
+                done, pending = pending, None
+                yield finish(done)
+            raise
+        if pending is not None:
+            yield finish(pending)
 
 
 def _ray(args, todo):

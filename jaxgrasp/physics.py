@@ -58,6 +58,7 @@ __all__ = [
     "squeeze_targets",
     "validate_grasp",
     "validate_many",
+    "validate_async",
     "validation_pool",
     "HandDesc",
     "ModelJob",
@@ -1376,6 +1377,16 @@ def validation_pool(processes: int | None = None):
     n = max(1, processes or os.cpu_count() or 1)
     return multiprocessing.get_context("spawn").Pool(
         n, initializer=signal.signal, initargs=(signal.SIGINT, signal.SIG_IGN))
+
+
+def validate_async(grasps: Sequence[tuple[Any, Any, Any]], pool,
+                   config: ValidationConfig | None = None):
+    """:func:`validate_many` on ``pool`` (:func:`validation_pool`) without waiting: the
+    jobs are made here and handed to the pool's processes, and the returned handle's
+    ``get()`` gives the list of :class:`ValidationResult` (in order) when they are done, so
+    that the caller can go on (e.g. search the next object on the device) meanwhile."""
+    cfg = config or ValidationConfig()
+    return pool.map_async(_run_job, [_job(h, b, q, cfg) for h, b, q in grasps])
 
 
 def validate_many(grasps: Sequence[tuple[Any, Any, Any]], processes: int | None = None,

@@ -298,6 +298,12 @@ class GraspProblem:
                 self._reports[spec] = program.lower(genome, obj).compile()
             return self._reports[spec]
 
+    def _genome_arrays(self, genome):
+        if self.wrist == "free":
+            return {"joints": jnp.asarray(genome["joints"], jnp.float32).reshape(self.genome_shape),
+                    "wrist": jnp.asarray(genome["wrist"], jnp.float32).reshape(6)}
+        return jnp.asarray(genome, jnp.float32).reshape(self.genome_shape)
+
     def report(self, genome, obj=None) -> dict:
         """The full report of one grasp as plain Python values (JSON-ready), one compiled
         program (:meth:`compile_report`).
@@ -311,12 +317,23 @@ class GraspProblem:
         the object's given frame) and ``object_in_hand`` (the object's pose in the hand frame).
         """
         obj = self._object(obj)
-        if self.wrist == "free":
-            q = {"joints": jnp.asarray(genome["joints"], jnp.float32).reshape(self.genome_shape),
-                 "wrist": jnp.asarray(genome["wrist"], jnp.float32).reshape(6)}
-        else:
-            q = jnp.asarray(genome, jnp.float32).reshape(self.genome_shape)
-        ev, quality = self.compile_report(obj)(q, obj)
+        q = self._genome_arrays(genome)
+        ev, quality = jax.device_get(self.compile_report(obj)(q, obj))
+        return self._report_dict(jax.device_get(q), ev, quality, obj)
+
+    def reports(self, genomes: Sequence, obj=None) -> list[dict]:
+        """:meth:`report` of many grasps: every call of the one compiled program is
+        dispatched before any result is read, and all come to the host in one transfer (so
+        that K candidates wait for the device once, not K times)."""
+        obj = self._object(obj)
+        program = self.compile_report(obj)
+        rows = [self._genome_arrays(g) for g in genomes]
+        values = jax.device_get([program(q, obj) for q in rows])
+        return [self._report_dict(q, ev, quality, obj)
+                for q, (ev, quality) in zip(jax.device_get(rows), values, strict=True)]
+
+    def _report_dict(self, q, ev, quality, obj) -> dict:
+        """The JSON-ready report of one grasp from its host arrays (:meth:`report`)."""
         out = {
             "fitness": float(ev["fitness"]),
             "feasible": bool(ev["feasible"]),
@@ -335,8 +352,8 @@ class GraspProblem:
             w = np.asarray(q["wrist"], float)
             seen = self.pose(q, obj)[1].geometry()  # its pose in the hand frame
             out["wrist"] = {"position": w[:3].tolist(), "rotvec": w[3:].tolist(),
-                            "rotation": np.asarray(wrist_mod.rotvec_matrix(q["wrist"][3:]),
-                                                   float).tolist()}
+                            "rotation": np.asarray(wrist_mod.rotvec_matrix(
+                                jnp.asarray(q["wrist"][3:])), float).tolist()}
             out["object_in_hand"] = {"position": np.asarray(seen.position, float).tolist(),
                                      "rotation": np.asarray(seen.rotation, float).tolist()}
         return out

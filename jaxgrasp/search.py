@@ -33,6 +33,7 @@ __all__ = [
     "archive_state",
     "best_restart",
     "candidate_grasps",
+    "hold_jobs",
     "init_restarts",
     "physics_pick",
     "pick_held",
@@ -43,6 +44,7 @@ __all__ = [
     "run_chunks",
     "run_chunks_archived",
     "run_restarts",
+    "set_verdicts",
     "state_members",
 ]
 
@@ -306,23 +308,36 @@ def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,
     chosen = archive_state(search, archive, state, k, min_distance)  # the archive's rule
     layouts = search.contact_layouts(chosen.genomes).reshape(len(chosen.fitness),
                                                              problem.hand.num_fingers, 4)
-    out = []
-    for rank, (flat, layout) in enumerate(zip(chosen.genomes, layouts)):
-        genome = search.genome(jnp.asarray(flat, jnp.float32))
-        out.append({"rank": rank, "genome": genome, "report": problem.report(genome),
-                    "layout": layout})
+    genomes = [search.genome(jnp.asarray(flat, jnp.float32)) for flat in chosen.genomes]
+    out = [{"rank": rank, "genome": genome, "report": report, "layout": layout}
+           for rank, (genome, report, layout) in enumerate(zip(
+               genomes, problem.reports(genomes), layouts, strict=True))]
     if validate and out:
         from jaxgrasp.physics import validate_many
 
-        jobs = []
-        for c in out:
-            q, seen = problem.pose(c["genome"])
-            jobs.append((problem.hand, seen, np.asarray(q)))
-        for c, res in zip(out, validate_many(jobs, processes=processes, config=config,
-                                             pool=pool)):
-            c["physics"] = res.to_dict()
-            c["holds"] = bool(res.success)
+        set_verdicts(out, validate_many(hold_jobs(problem, out), processes=processes,
+                                        config=config, pool=pool))
     return out
+
+
+def hold_jobs(problem, candidates: list[dict]) -> list[tuple]:
+    """``(hand, object as the hand sees it, q [F, J])`` of each of :func:`candidate_grasps`'
+    ``candidates`` (made with ``validate=False``): the grasps of
+    :func:`jaxgrasp.physics.validate_many` (or ``validate_async``)."""
+    jobs = []
+    for c in candidates:
+        q, seen = problem.pose(c["genome"])
+        jobs.append((problem.hand, seen, np.asarray(q)))
+    return jobs
+
+
+def set_verdicts(candidates: list[dict], results) -> list[dict]:
+    """``candidates`` with the hold tests' ``results`` (one ``ValidationResult`` each, in
+    order) as their ``physics`` and ``holds``, as :func:`candidate_grasps` gives them."""
+    for c, res in zip(candidates, results, strict=True):
+        c["physics"] = res.to_dict()
+        c["holds"] = bool(res.success)
+    return candidates
 
 
 #: Grasps an archive keeps per candidate asked for: room to pick ``k`` distinct ones that hold.

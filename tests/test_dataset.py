@@ -101,6 +101,56 @@ def test_a_rerun_skips_finished_objects(objects, local_run, tmp_path, capsys):
     assert _files(out) == _files(local_run)
 
 
+def test_a_pool_tests_one_object_while_the_next_is_searched(objects, local_run, tmp_path,
+                                                            monkeypatch):
+    """With a pool of hold-test processes the files are those of the one-process run, and the
+    first object's hold tests were handed to the pool before the second object's search."""
+    order = []
+    from jaxgrasp import physics
+
+    search, submit = dataset.search_object, physics.validate_async
+
+    def searched(args, name, path):
+        order.append(("search", name))
+        return search(args, name, path)
+
+    def submitted(grasps, pool, config=None):
+        order.append(("tests", len(grasps)))
+        return submit(grasps, pool, config)
+
+    monkeypatch.setattr(dataset, "search_object", searched)
+    monkeypatch.setattr(physics, "validate_async", submitted)
+    out = tmp_path / "out"
+    argv = ["--objects", str(objects), "--out", str(out), *TINY[:-1], "2"]
+    assert dataset.main(argv) == 0
+    assert _files(out) == _files(local_run)
+    assert [o[0] for o in order] == ["search", "tests", "search", "tests"]
+
+
+def test_ctrl_c_in_a_search_keeps_the_object_whose_tests_run(objects, local_run, tmp_path,
+                                                             monkeypatch, capsys):
+    """Ctrl-C while the second object is searched: the first object's hold tests finish and
+    its file is written; exit 130, and the same command finishes the rest."""
+    search = dataset.search_object
+    calls = []
+
+    def interrupted(args, name, path):
+        calls.append(name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return search(args, name, path)
+
+    monkeypatch.setattr(dataset, "search_object", interrupted)
+    out = tmp_path / "out"
+    argv = ["--objects", str(objects), "--out", str(out), *TINY[:-1], "2"]
+    assert dataset.main(argv) == 130
+    assert "interrupted; 1/2 objects done" in capsys.readouterr().err
+    assert _files(out) == {"box0.json": _files(local_run)["box0.json"]}
+    monkeypatch.setattr(dataset, "search_object", search)
+    assert dataset.main(argv) == 0
+    assert _files(out) == _files(local_run)
+
+
 def test_ray_gives_the_same_files_when_a_worker_is_killed(objects, local_run, tmp_path):
     """A local Ray cluster writes the one-machine run's files, also when one of its workers
     is killed mid-task (the task runs again elsewhere)."""
