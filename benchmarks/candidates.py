@@ -6,6 +6,7 @@
         [--random-boxes 4] [--shapes ...] [--meshes PATH ...] [--generations 5000]
         [--population 400] [--restarts 1] [--processes N] [--json FILE]
         [--squeeze-depth IN] [--pregrasp-distance IN] [--friction MU]
+        [--squeeze depth|balanced] [--squeeze-force N] [--squeeze-friction MU]
     python -m benchmarks.candidates --table FILE
     python -m benchmarks.candidates --revalidate FILE [hold-test flags] --json OUT
 
@@ -149,7 +150,7 @@ def slim_physics(phys: dict) -> dict:
 #: Hold-test settings the benchmark can change: ``ValidationConfig`` field -> flag.
 PHYSICS_FLAGS = {"model_kp": "--model-kp", "squeeze_depth": "--squeeze-depth",
                  "pregrasp_distance": "--pregrasp-distance", "friction": "--friction",
-                 "squeeze_force": "--squeeze-force"}
+                 "squeeze_force": "--squeeze-force", "squeeze_friction": "--squeeze-friction"}
 _MAY_BE_ZERO = ("squeeze_depth", "pregrasp_distance")
 
 
@@ -249,6 +250,8 @@ def parser() -> argparse.ArgumentParser:
                    help="the hold test's squeeze (default depth; docs/physics.md)")
     p.add_argument("--squeeze-force", type=float, default=None, metavar="N",
                    help="the balanced squeeze's total normal force, N (default 10)")
+    p.add_argument("--squeeze-friction", type=float, default=None, metavar="MU",
+                   help="the friction the balanced squeeze's forces may use (default 0.5)")
     p.add_argument("--candidates", type=int, default=32, metavar="K",
                    help="candidates per search (default 32)")
     p.add_argument("--candidate-distance", type=float, default=0.2,

@@ -171,14 +171,16 @@ def test_candidates_smallest_setting(tmp_path):
     assert "fingertips touching" in redone["touching_markdown"]
     balanced = tmp_path / "balanced.json"
     assert candidates.main(["--revalidate", str(out), "--squeeze", "balanced",
-                            "--squeeze-force", "8", "--processes", "1", "--json",
-                            str(balanced)]) == 0
+                            "--squeeze-force", "8", "--squeeze-friction", "0.4",
+                            "--processes", "1", "--json", str(balanced)]) == 0
     redone = json.loads(balanced.read_text())
-    assert redone["settings"]["physics"] == {"squeeze": "balanced", "squeeze_force": 8.0}
+    assert redone["settings"]["physics"] == {"squeeze": "balanced", "squeeze_force": 8.0,
+                                             "squeeze_friction": 0.4}
     assert all(c["physics"]["squeeze_kind"] in ("depth", "balanced")
                for r in redone["runs"] for c in r["records"])
     for bad in (["--json", str(tmp_path / "x.json")], ["--squeeze-depth", "-1"],
-                ["--friction", "0"], ["--pregrasp-distance", "nan"], ["--squeeze-force", "0"]):
+                ["--friction", "0"], ["--pregrasp-distance", "nan"], ["--squeeze-force", "0"],
+                ["--squeeze-friction", "-0.1"]):
         target = [] if "--json" in bad else ["--json", str(tmp_path / "x.json")]
         args = ["--revalidate", str(out if "--json" not in bad else tmp_path / "none.json")]
         assert candidates.main([*args, *bad, *target]) == 2
