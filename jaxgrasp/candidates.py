@@ -18,7 +18,7 @@ Two distances:
 * :func:`grasp_distance`, over the genes themselves: the largest difference of any one gene.
 
 Each has a matrix form over two sets of rows (:func:`layout_distances`,
-:func:`grasp_distances`), which the archive's merge uses.
+:func:`grasp_distances`).
 
 A search's population converges: at the end most of its members are copies of one grasp.
 :class:`Archive` keeps the distinct good grasps it passed on the way: every few generations
@@ -136,8 +136,8 @@ def _per_finger(layouts) -> np.ndarray:
 
 def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2,
                    distance=grasp_distance, maximize: bool = True,
-                   feasible_only: bool = True, descriptors=None, distinct: int = 0,
-                   distances=None) -> np.ndarray:
+                   feasible_only: bool = True, descriptors=None,
+                   distinct: int = 0) -> np.ndarray:
     """Indices of the best ``k`` genomes that differ pairwise by more than ``min_distance``.
 
     Args:
@@ -153,11 +153,7 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
             contact layouts, with :func:`layout_distance`).
         distinct: the first ``distinct`` rows already differ pairwise by more than
             ``min_distance`` (an archive's members, :func:`archive_update`): they are not
-            compared with each other, and the choice is the same greedy one made from one
-            matrix of distances from the other rows to all.
-        distances: ``distances(a [n, E], b [m, E]) -> [n, m]``, ``distance`` as a matrix
-            (:func:`layout_distances`, :func:`grasp_distances`; default ``distance``
-            broadcast); used with ``distinct``.
+            compared with each other, and the choice is the same greedy one.
 
     Returns:
         ``[k' <= k]`` int indices into ``genomes``, best first.
@@ -178,8 +174,8 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
         order = order[np.sort(first)]
     rows = g[order]
     if distinct and min_distance >= 0:
-        return order[_greedy_past_distinct(rows, order < distinct, min_distance, distance,
-                                           distances)[:k]]
+        return order[_greedy_past_distinct(rows, order < distinct, min_distance,
+                                           distance)[:k]]
     chosen: list[int] = []
     near = np.zeros(len(order), bool)  # within min_distance of a chosen one
     for pos, i in enumerate(order):
@@ -192,28 +188,36 @@ def distinct_top_k(genomes, fitness, feasible, k: int, min_distance: float = 0.2
     return np.asarray(chosen, dtype=np.int64)
 
 
-def _greedy_past_distinct(rows: np.ndarray, old: np.ndarray, min_distance: float, distance,
-                          distances) -> np.ndarray:
+def _greedy_past_distinct(rows: np.ndarray, old: np.ndarray, min_distance: float,
+                          distance) -> np.ndarray:
     """Positions in ``rows [M, E]`` (ranked, best first) that the greedy scan of
     :func:`distinct_top_k` chooses, where the rows marked ``old [M]`` differ pairwise by more
     than ``min_distance``: an old row is then left out only by a chosen new row ranked above
-    it, so the scan steps through the new rows alone, with their distances to all rows."""
+    it, so the scan steps through the new rows alone.  Distances are computed as the scan
+    needs them (a new row against the old rows above it still free; a chosen row against
+    the rows it may leave out), not as whole matrices: a merged population is mostly near
+    a few grasps, so few rows get that far."""
     old_pos, new_pos = np.flatnonzero(old), np.flatnonzero(~old)
-    if distances is None:
-        distances = lambda a, b: _blocked(lambda x: distance(x[:, None], b[None]), a, b.size)  # noqa: E731
-    new = rows[new_pos]
-    near_old = distances(new, rows[old_pos]) <= min_distance  # [n, o]
-    near_new = distances(new, new) <= min_distance            # [n, n]
+    old_rows, new_rows = rows[old_pos], rows[new_pos]
+    near = lambda a, b: distance(a, b) <= min_distance  # noqa: E731
     above = np.searchsorted(old_pos, new_pos)  # old rows ranked above each new row
     old_free = np.ones(len(old_pos), bool)     # not near a chosen new row ranked above it
     new_near = np.zeros(len(new_pos), bool)    # near a chosen new row
     chosen = np.zeros(len(new_pos), bool)
     for j, a in enumerate(above):
-        if new_near[j] or np.any(near_old[j, :a] & old_free[:a]):
+        if new_near[j]:
+            continue
+        free = np.flatnonzero(old_free[:a])
+        if len(free) and np.any(near(old_rows[free], new_rows[j])):
             continue
         chosen[j] = True
-        new_near |= near_new[j]
-        old_free[a:] &= ~near_old[j, a:]
+        later = np.arange(j + 1, len(new_pos))
+        later = later[~new_near[later]]
+        if len(later):
+            new_near[later] |= near(new_rows[later], new_rows[j])
+        free = np.flatnonzero(old_free[a:]) + a
+        if len(free):
+            old_free[free] &= ~near(old_rows[free], new_rows[j])
     return np.sort(np.concatenate([old_pos[old_free], new_pos[chosen]]))
 
 
@@ -235,12 +239,11 @@ def empty_archive(num_genes: int) -> Archive:
 
 def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
                    min_distance: float = 0.2, maximize: bool = True, describe=None,
-                   distance=grasp_distance, admit=None, distances=None,
-                   descriptors=None) -> Archive:
+                   distance=grasp_distance, admit=None, descriptors=None) -> Archive:
     """The best ``capacity`` feasible members of ``archive`` and ``genomes [N, D]`` (with
     ``fitness [N]``, ``feasible [N]``) that differ pairwise by more than ``min_distance``
     (:func:`distinct_top_k`, ``distance`` over ``describe(genomes [M, D]) -> [M, E]``,
-    default the genomes; ``distances`` its matrix form); the archive's members come first, so
+    default the genomes); the archive's members come first, so
     ties keep the older one. The archive's members must differ pairwise by more than
     ``min_distance`` under ``distance``, as every archive made by :func:`empty_archive` and
     this function with the same two does. ``admit(descriptors [M, E]) -> [M]`` bool, when
@@ -264,5 +267,5 @@ def archive_update(archive: Archive, genomes, fitness, feasible, capacity: int,
         ok = ok & np.asarray(admit(desc), bool).reshape(-1)
     keep = distinct_top_k(g, f, ok, capacity, min_distance, distance=distance,
                           maximize=maximize, descriptors=desc,
-                          distinct=len(archive.fitness), distances=distances)
+                          distinct=len(archive.fitness))
     return Archive(g[keep], f[keep], ok[keep], desc[keep] if describe is not None else None)

@@ -270,7 +270,6 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
         archive_update,
         empty_archive,
         layout_distance,
-        layout_distances,
         touches,
     )
 
@@ -280,7 +279,7 @@ def archive_state(search: GraspSearch, archive, state: EvolutionState, capacity:
         archive = empty_archive(genomes.shape[-1])
     return archive_update(archive, genomes, fitness, feasible, capacity, min_distance,
                           describe=search.contact_layouts, distance=layout_distance,
-                          distances=layout_distances, admit=touches, descriptors=layouts)
+                          admit=touches, descriptors=layouts)
 
 
 def candidate_grasps(search: GraspSearch, state: EvolutionState, k: int,

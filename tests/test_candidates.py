@@ -93,9 +93,8 @@ def test_archive_merge_is_the_plain_greedy_choice(seed):
     copies of members, rows refused by ``admit`` and a distance of 0; layouts and genes."""
     rng = np.random.default_rng(seed)
     fingers = 2 + seed
-    for distance, distances, admit in ((layout_distance, layout_distances, touches),
-                                       (layout_distance, None, None),
-                                       (grasp_distance, grasp_distances, None)):
+    for distance, admit in ((layout_distance, touches), (layout_distance, None),
+                            (grasp_distance, None)):
         for min_distance in (0.0, 0.3, 1.0):
             archive = empty_archive(4 * fingers)
             for _ in range(4):
@@ -104,7 +103,7 @@ def test_archive_merge_is_the_plain_greedy_choice(seed):
                     g = np.concatenate([g, archive.genomes[: len(archive.fitness) // 2 + 1]])
                 f, ok = np.round(rng.normal(size=len(g)), 1), rng.random(len(g)) > 0.2
                 merged = archive_update(archive, g, f, ok, 12, min_distance, distance=distance,
-                                        distances=distances, admit=admit)
+                                        admit=admit)
                 all_g = np.concatenate([archive.genomes, g])
                 all_ok = np.concatenate([archive.feasible, ok])
                 if admit is not None:
