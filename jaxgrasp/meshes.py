@@ -169,6 +169,17 @@ def _angle(cross, dot):
     return jnp.where(zero, 0.0, jnp.arctan2(cross, jnp.where(zero, 1.0, dot)))
 
 
+def _angle_sum(u, v):
+    """``_angle(*u) + _angle(*v)`` for two angles of one sign whose sum lies in ``(-pi, pi)``
+    (the two arcs of an edge seen from the disc's centre: parts of the edge's own angle), as
+    ONE ``atan2`` of the product of the complex numbers ``dot + i cross``; a zero pair counts
+    as angle 0, as in :func:`_angle`."""
+    (c1, d1), (c2, d2) = u, v
+    zero1, zero2 = (c1 == 0.0) & (d1 == 0.0), (c2 == 0.0) & (d2 == 0.0)
+    d1, d2 = jnp.where(zero1, 1.0, d1), jnp.where(zero2, 1.0, d2)
+    return _angle(c1 * d2 + d1 * c2, d1 * d2 - c1 * c2)
+
+
 def disc_triangle_area(r2, px, py, t):
     """Exact area of the disc of squared radius ``r2`` centred at ``(px, py)`` ∩ the 2-D
     triangle of ``t``: the sum over the edges ``(a, b)`` (relative to the centre) of the
@@ -192,8 +203,8 @@ def disc_triangle_area(r2, px, py, t):
         t1 = jnp.where(disc > 0.0, t1, 1.0)
         p0x, p0y = ax + t0 * dx, ay + t0 * dy
         p1x, p1y = ax + t1 * dx, ay + t1 * dy
-        sector = (_angle(ax * p0y - ay * p0x, ax * p0x + ay * p0y)
-                  + _angle(p1x * by - p1y * bx, p1x * bx + p1y * by))
+        sector = _angle_sum((ax * p0y - ay * p0x, ax * p0x + ay * p0y),
+                            (p1x * by - p1y * bx, p1x * bx + p1y * by))
         total = total + 0.5 * r2 * sector + 0.5 * (p0x * p1y - p0y * p1x)
     return jnp.abs(total)
 

@@ -15,7 +15,7 @@ from _reference import (
     sphere_area_ref,
 )
 
-from jaxgrasp.meshes import load_mesh
+from jaxgrasp.meshes import disc_triangle_area, load_mesh, triangle_frames
 from jaxgrasp.objects import Box, GraspObject
 
 #: Stated bounds of the signed-distance grid (grid_step 0.125 in) for points within 0.5 in
@@ -67,6 +67,26 @@ def _check_areas(m, n=24, seed=0):
     ref = np.array([mesh_sphere_area_ref(tri, c, r) for c, r in zip(cents, radius, strict=True)])
     err = np.abs(got - ref) / (math.pi * radius**2)
     return err.max()
+
+
+# the disc's centre inside, at a vertex, on an edge, on an edge's line, far outside; radii from
+# a sliver to the whole triangle
+_DISC_CENTRES = [(0.3, 0.2), (0.0, 0.0), (1.0, 0.0), (0.5, 0.0), (2.5, 0.0), (0.4, 0.9),
+                 (-0.7, -0.4), (3.0, 3.0)]
+
+
+@pytest.mark.parametrize("centre", _DISC_CENTRES)
+def test_disc_triangle_area_matches_the_float64_reference(centre):
+    tri = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.3, 0.8, 0.0]])
+    frame = jnp.asarray(triangle_frames(tri[None]), jnp.float32)
+    c = np.array([*centre, 0.0])
+    for r in (1e-3, 0.05, 0.3, 0.7, 1.5, 4.0):
+        d = c - tri[0]
+        px, py = float(d @ np.asarray(frame[0, 3:6])), float(d @ np.asarray(frame[0, 6:9]))
+        got = float(disc_triangle_area(jnp.float32(r * r), jnp.float32(px), jnp.float32(py),
+                                       frame[0]))
+        ref = mesh_sphere_area_ref(tri[None], c, r)
+        assert abs(got - ref) <= 1e-6 + 1e-5 * math.pi * r * r, (centre, r, got, ref)
 
 
 def test_reference_disc_triangle_agrees_with_the_exact_box_area():
