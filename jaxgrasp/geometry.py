@@ -93,6 +93,26 @@ def atan2_nonneg(y, x):
     return jnp.where(y > x, _PI_2 - a, a)
 
 
+def atan2(y, x):
+    """``atan2(y, x)`` in ``[-pi, pi]`` with IEEE signed zeros (``atan2(-0, -1) = -pi``,
+    ``(0, 0) -> 0``): :func:`atan2_nonneg` of ``|y|, |x|`` mirrored into the quadrant, the
+    same polynomial accuracy (XLA:CPU computes a general ``atan2`` with a scalar library call
+    per element); other dtypes use ``jnp.arctan2``."""
+    if jnp.result_type(y, x) != jnp.float32:
+        return jnp.arctan2(y, x)
+    a = atan2_nonneg(jnp.abs(y), jnp.abs(x))
+    return jnp.copysign(jnp.where(jnp.signbit(x), math.pi - a, a), y)
+
+
+def pseudo_angle(y, x):
+    """A key ``[-2, 2]`` that orders points ``(x, y)`` as ``atan2(y, x)`` does (strictly
+    increasing in the angle; ``(0, 0) -> 0`` as ``atan2``): ``1 - x / (|x| + |y|)``, negated
+    below the x axis. No transcendental function: for sorting by angle."""
+    s = jnp.abs(x) + jnp.abs(y)
+    k = 1.0 - x / jnp.where(s > 0.0, s, 1.0)
+    return jnp.where(s > 0.0, jnp.where(jnp.signbit(y), -k, k), 0.0)
+
+
 def _quadrant_area(x, y, r, r2):
     """Signed area of ``disc(0, r) ∩ [0, x] × [0, y]`` (sign = sign(x) sign(y)).
 

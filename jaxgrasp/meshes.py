@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp.geometry import vec_mat
+from jaxgrasp.geometry import atan2, vec_mat
 from jaxgrasp.objects import ObjectGeometry
 from jaxgrasp.shapes import MARGIN_CAP, _check_pose
 from jaxgrasp.units import INCHES_PER_METRE
@@ -166,7 +166,7 @@ def _angle(cross, dot):
     """``atan2(cross, dot)``, 0 for two zero arguments (a zero-length vector: ``atan2(0, -0)``
     would be ``pi``)."""
     zero = (cross == 0.0) & (dot == 0.0)
-    return jnp.where(zero, 0.0, jnp.arctan2(cross, jnp.where(zero, 1.0, dot)))
+    return jnp.where(zero, 0.0, atan2(cross, jnp.where(zero, 1.0, dot)))
 
 
 def _angle_sum(u, v):

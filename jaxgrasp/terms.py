@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
-from jaxgrasp import metrics
-from jaxgrasp.geometry import atan2_nonneg, dot_c
+from jaxgrasp import metrics, tracing
+from jaxgrasp.geometry import atan2, atan2_nonneg, dot_c, pseudo_angle
 from jaxgrasp.kinematics import parts_of
 
 if TYPE_CHECKING:
@@ -144,7 +144,8 @@ def _plane_normal(c):
 def _sort_by(key, *payload):
     """Lists of ``N`` arrays sorted by ``key`` (ascending, stable: as ``argsort``), by an
     odd-even transposition network of compare-exchanges: a few selects per pair instead of
-    a sort, which vmaps into elementwise operations."""
+    a sort, which vmaps into elementwise operations (each round stored, not fused into the
+    next: XLA:CPU would recompute the whole network per output)."""
     key, payload = list(key), [list(v) for v in payload]
     n = len(key)
     for r in range(n):
@@ -153,6 +154,7 @@ def _sort_by(key, *payload):
             for v in [key, *payload]:
                 v[i], v[i + 1] = (jnp.where(swap, v[i + 1], v[i]),
                                   jnp.where(swap, v[i], v[i + 1]))
+        key, *payload = tracing.barrier((key, *payload))  # a round's selects stored once
     return key, *payload
 
 
@@ -186,13 +188,15 @@ def _polygon_c(t):
     e2 = (bb, sign + ny * ny * a, -ny)
     u = [dot_c(v, e1) for v in d]
     v = [dot_c(w, e2) for w in d]
-    _, u, v = _sort_by([jnp.arctan2(y, x) for x, y in zip(u, v)], u, v)
+    # sorted by a pseudo-angle (the order of atan2, no transcendental), stored once
+    keys = tracing.store_once([pseudo_angle(y, x) for x, y in zip(u, v)], u[0])
+    _, u, v = _sort_by(keys, u, v)
     u, v = jnp.stack(u, -1), jnp.stack(v, -1)
     un, vn = jnp.roll(u, -1, -1), jnp.roll(v, -1, -1)
     up, vp = jnp.roll(u, 1, -1), jnp.roll(v, 1, -1)
     area = 0.5 * jnp.sum(u * vn - un * v, -1)
     ex, ey, px, py = un - u, vn - v, up - u, vp - v
-    angle = jnp.arctan2(ex * py - ey * px, ex * px + ey * py)
+    angle = atan2(ex * py - ey * px, ex * px + ey * py)
     angle = jnp.where(angle < 0.0, angle + 2.0 * math.pi, angle)
     return jnp.maximum(area, 0.0), angle
 
@@ -202,7 +206,8 @@ def _polygon(ctx: GraspContext):
     than three fingers (and no ``params.finger_roles``), else ``None`` (the triangle)."""
     if ctx.params.finger_roles is not None or ctx.hand.num_fingers <= 3:
         return None
-    return _polygon_c(kin_parts(ctx).tips)
+    # the tips and the polygon stored once: two terms read it
+    return tracing.barrier(_polygon_c(tracing.barrier(kin_parts(ctx).tips)))
 
 
 # ----------------------------------------------------------------------------- the paper's

@@ -289,3 +289,26 @@ def test_fingertip_contacts_and_geometry():
         n = np.cross(v[1] - v[0], v[2] - v[0])
         n /= np.linalg.norm(n)
         assert np.max(normals6 @ n) > 1 - 1e-6
+
+
+def test_fast_atan2_and_pseudo_angle_against_numpy():
+    from jaxgrasp.geometry import atan2, pseudo_angle
+
+    rng = np.random.default_rng(0)
+    vals = np.concatenate([rng.normal(size=4000) * 10.0 ** rng.uniform(-6, 3, 4000),
+                           [0.0, -0.0, 1.0, -1.0, 1e-30, -1e-30]]).astype(np.float32)
+    y, x = np.meshgrid(vals[::40], vals[::40])
+    y, x = np.concatenate([y.ravel(), vals]), np.concatenate([x.ravel(), vals[::-1]])
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    got = np.asarray(jax.jit(atan2)(jnp.asarray(y), jnp.asarray(x)))
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, rtol=0, atol=5e-7)
+    assert np.array_equal(np.signbit(got), np.signbit(ref))  # IEEE signed zeros and +-pi
+    # the pseudo-angle orders points as atan2 does (to float32 rounding of near-ties);
+    # (0, 0) -> 0 whatever the zeros' signs
+    key = np.asarray(jax.jit(pseudo_angle)(jnp.asarray(y), jnp.asarray(x)), np.float64)
+    zero = (x == 0.0) & (y == 0.0)
+    order = np.argsort(key[~zero], kind="stable")
+    assert np.all(np.diff(ref[~zero][order]) >= -1e-6)
+    assert np.all(key[zero] == 0.0)
+    assert float(pseudo_angle(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
