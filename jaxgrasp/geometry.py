@@ -67,6 +67,37 @@ _PI_2 = 0.5 * math.pi
 _PI_4 = 0.25 * math.pi
 
 
+# Cody-Waite split of pi/2 (Cephes): the first parts have short mantissas, so that
+# j * part is exact in float32 for the quadrant numbers j of the arguments served here
+_PIO2 = (1.5703125, 4.837512969970703125e-4, 7.549789948768648e-8)
+
+
+def sincos(x):
+    """``(sin x, cos x)`` (rad) with one shared range reduction and two short polynomials.
+
+    XLA:CPU computes ``sin`` and ``cos`` with a scalar library call per element; this is
+    vectorised arithmetic: ``x = j pi/2 + r`` with ``|r| <= pi/4`` (the three-part
+    Cody-Waite reduction of Cephes ``sinf``), Cephes' float32 minimax polynomials for
+    ``sin r`` and ``cos r`` (about 1 ulp), then the quadrant ``j mod 4`` picks and signs
+    them.  Accurate to a few 1e-7 for ``|x|`` up to about 1e4 (the quadrature nodes it
+    serves lie within a few pi); other dtypes use ``jnp.sin``/``jnp.cos``.
+    """
+    if jnp.result_type(x) != jnp.float32:
+        return jnp.sin(x), jnp.cos(x)
+    j = jnp.round(x * (2.0 / math.pi))
+    r = ((x - j * _PIO2[0]) - j * _PIO2[1]) - j * _PIO2[2]
+    z = r * r
+    s = r + r * z * ((-1.9515295891e-4 * z + 8.3321608736e-3) * z - 1.6666654611e-1)
+    c = 1.0 - 0.5 * z + z * z * ((2.443315711809948e-5 * z - 1.388731625493765e-3) * z
+                                 + 4.166664568298827e-2)
+    q = j.astype(jnp.int32) & 3
+    swap = (q & 1) == 1
+    sin = jnp.where(swap, c, s)
+    cos = jnp.where(swap, s, c)
+    return (jnp.where((q & 2) == 2, -sin, sin),
+            jnp.where((q == 1) | (q == 2), -cos, cos))
+
+
 def atan2_nonneg(y, x):
     """``atan2(y, x)`` for ``y, x >= 0`` (an angle in ``[0, pi/2]``; ``(0, 0) -> 0``).
 
@@ -102,6 +133,19 @@ def atan2(y, x):
         return jnp.arctan2(y, x)
     a = atan2_nonneg(jnp.abs(y), jnp.abs(x))
     return jnp.copysign(jnp.where(jnp.signbit(x), math.pi - a, a), y)
+
+
+def acos(x):
+    """``arccos(clip(x, -1, 1))`` (rad) as :func:`atan2` of ``sqrt((1 - x)(1 + x))`` and ``x``
+    (vectorised; XLA:CPU's ``arccos`` is a scalar library call per element)."""
+    x = jnp.clip(x, -1.0, 1.0)
+    return atan2(jnp.sqrt((1.0 - x) * (1.0 + x)), x)
+
+
+def asin(x):
+    """``arcsin(clip(x, -1, 1))`` (rad), as :func:`acos`."""
+    x = jnp.clip(x, -1.0, 1.0)
+    return atan2(x, jnp.sqrt((1.0 - x) * (1.0 + x)))
 
 
 def pseudo_angle(y, x):

@@ -43,9 +43,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrasp.geometry import point_segment_distance2_c, segment_distance2_c, vec_mat
+from jaxgrasp.geometry import (
+    acos,
+    asin,
+    atan2,
+    point_segment_distance2_c,
+    segment_distance2_c,
+    sincos,
+    vec_mat,
+)
 from jaxgrasp.objects import ObjectGeometry
-from jaxgrasp.tracing import is_concrete
+from jaxgrasp.tracing import is_concrete, store_once
 
 __all__ = [
     "Sphere",
@@ -110,7 +118,7 @@ def _unit(v, fallback):
 
 
 def _safe_acos(x):
-    return jnp.arccos(jnp.clip(x, -1.0, 1.0))
+    return acos(x)
 
 
 def _stack(c):
@@ -189,19 +197,21 @@ def _band_area(ring, lo, hi, mid, half, rho_p, z_p, big_r2):
     integrand smooth at those ends, and the ``phi`` range is Gauss-Legendre integrated.
     """
     safe_half = jnp.maximum(half, _TINY)
-    p0 = jnp.arcsin(jnp.clip((lo - mid) / safe_half, -1.0, 1.0))
-    p1 = jnp.arcsin(jnp.clip((hi - mid) / safe_half, -1.0, 1.0))
+    # per band, read by every node: stored once, not recomputed in each node's fusion
+    p0, p1 = store_once((asin((lo - mid) / safe_half), asin((hi - mid) / safe_half)),
+                        jnp.ravel(half)[0])
     x = jnp.asarray(_GL_X, p0.dtype)
     w = jnp.asarray(_GL_W, p0.dtype)
     c, hw = 0.5 * (p0 + p1), 0.5 * (p1 - p0)
     phi = c[..., None] + hw[..., None] * x
-    t = mid[..., None] + half[..., None] * jnp.sin(phi)
+    sin_phi, cos_phi = sincos(phi)
+    t = mid[..., None] + half[..., None] * sin_phi
     a, z, ds = ring(t)
     rp = rho_p[..., None]
     s2 = big_r2[..., None] - jnp.square(z - z_p[..., None])
     num = a * a + rp * rp - s2
     arc = 2.0 * a * _safe_acos(num / jnp.maximum(2.0 * a * rp, _TINY))
-    f = arc * ds * half[..., None] * jnp.cos(phi)
+    f = arc * ds * half[..., None] * cos_phi
     area = hw * jnp.sum(w * f, axis=-1)
     return jnp.where((half > 0.0) & (p1 > p0), jnp.maximum(area, 0.0), 0.0)
 
@@ -220,12 +230,16 @@ def _hemisphere_area(r, h, rho, z, big_r):
     in^2 (the band of latitudes ``alpha in [0, pi/2]`` around ``+z``)."""
     dz = z - h
     dist = jnp.sqrt(rho * rho + dz * dz)
-    beta = jnp.arctan2(rho, dz)                             # polar angle of the ball centre
+    beta = atan2(rho, dz)                                   # polar angle of the ball centre
     gap = jnp.abs(r - dist)
     cos0 = (r * r + dist * dist - big_r * big_r) / jnp.maximum(2.0 * r * dist, _TINY)
     theta0 = jnp.where(dist > 1e-9, _safe_acos(cos0), jnp.where(big_r > r, math.pi, 0.0))
     theta0 = jnp.where(gap < big_r, theta0, 0.0)
-    ring = lambda t: (r * jnp.sin(t), h + r * jnp.cos(t), jnp.full_like(t, r))
+
+    def ring(t):
+        sin_t, cos_t = sincos(t)
+        return r * sin_t, h + r * cos_t, jnp.full_like(t, r)
+
     zero = jnp.zeros_like(rho)
     return _band_area(ring, zero, zero + 0.5 * math.pi, beta, theta0, rho, z, big_r * big_r)
 

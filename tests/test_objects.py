@@ -312,3 +312,22 @@ def test_fast_atan2_and_pseudo_angle_against_numpy():
     assert np.all(np.diff(ref[~zero][order]) >= -1e-6)
     assert np.all(key[zero] == 0.0)
     assert float(pseudo_angle(jnp.float32(0.0), jnp.float32(0.0))) == 0.0
+
+
+def test_fast_sincos_acos_asin_against_numpy():
+    from jaxgrasp.geometry import acos, asin, sincos
+
+    rng = np.random.default_rng(1)
+    x = np.concatenate([np.linspace(-20.0, 20.0, 200001), rng.uniform(-1e4, 1e4, 20000),
+                        [0.0, -0.0, np.pi / 4, np.pi / 2, np.pi]]).astype(np.float32)
+    s, c = jax.jit(sincos)(jnp.asarray(x))
+    x64 = x.astype(np.float64)
+    np.testing.assert_allclose(np.asarray(s), np.sin(x64), rtol=0, atol=2e-7)
+    np.testing.assert_allclose(np.asarray(c), np.cos(x64), rtol=0, atol=2e-7)
+    u = np.concatenate([np.linspace(-1.0, 1.0, 200001), [-1.5, 1.5, 0.999999, -0.999999]])
+    u = u.astype(np.float32)
+    u64 = np.clip(u.astype(np.float64), -1.0, 1.0)
+    # within a few float32 steps of the argument: arccos' slope is unbounded at +-1
+    tol = 4e-7 + 2e-7 / np.sqrt(np.maximum(1.0 - u64 * u64, 1e-14))
+    assert np.all(np.abs(np.asarray(jax.jit(acos)(jnp.asarray(u))) - np.arccos(u64)) <= tol)
+    assert np.all(np.abs(np.asarray(jax.jit(asin)(jnp.asarray(u))) - np.arcsin(u64)) <= tol)
