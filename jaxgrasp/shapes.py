@@ -117,10 +117,6 @@ def _unit(v, fallback):
                      jnp.broadcast_to(jnp.asarray(fallback, v.dtype), v.shape))
 
 
-def _safe_acos(x):
-    return acos(x)
-
-
 def _stack(c):
     return jnp.stack(jnp.broadcast_arrays(*c), axis=-1)
 
@@ -176,8 +172,8 @@ def disc_disc_area(a2, b, dist):
     a = jnp.sqrt(a2)
     d = jnp.maximum(dist, 1e-12)
     b2 = b * b
-    t1 = a2 * _safe_acos((d * d + a2 - b2) / jnp.maximum(2.0 * d * a, _TINY))
-    t2 = b2 * _safe_acos((d * d + b2 - a2) / jnp.maximum(2.0 * d * b, _TINY))
+    t1 = a2 * acos((d * d + a2 - b2) / jnp.maximum(2.0 * d * a, _TINY))
+    t2 = b2 * acos((d * d + b2 - a2) / jnp.maximum(2.0 * d * b, _TINY))
     k = (-d + a + b) * (d + a - b) * (d - a + b) * (d + a + b)
     lens = t1 + t2 - 0.5 * jnp.sqrt(jnp.maximum(k, 0.0))
     small = jnp.minimum(a, b)
@@ -210,7 +206,7 @@ def _band_area(ring, lo, hi, mid, half, rho_p, z_p, big_r2):
     rp = rho_p[..., None]
     s2 = big_r2[..., None] - jnp.square(z - z_p[..., None])
     num = a * a + rp * rp - s2
-    arc = 2.0 * a * _safe_acos(num / jnp.maximum(2.0 * a * rp, _TINY))
+    arc = 2.0 * a * acos(num / jnp.maximum(2.0 * a * rp, _TINY))
     f = arc * ds * half[..., None] * cos_phi
     area = hw * jnp.sum(w * f, axis=-1)
     return jnp.where((half > 0.0) & (p1 > p0), jnp.maximum(area, 0.0), 0.0)
@@ -233,7 +229,7 @@ def _hemisphere_area(r, h, rho, z, big_r):
     beta = atan2(rho, dz)                                   # polar angle of the ball centre
     gap = jnp.abs(r - dist)
     cos0 = (r * r + dist * dist - big_r * big_r) / jnp.maximum(2.0 * r * dist, _TINY)
-    theta0 = jnp.where(dist > 1e-9, _safe_acos(cos0), jnp.where(big_r > r, math.pi, 0.0))
+    theta0 = jnp.where(dist > 1e-9, acos(cos0), jnp.where(big_r > r, math.pi, 0.0))
     theta0 = jnp.where(gap < big_r, theta0, 0.0)
 
     def ring(t):
